@@ -1,0 +1,1 @@
+"""Learning over the twin: episode runners, Gymnasium environments, training, evaluation, the BO tuner."""

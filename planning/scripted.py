@@ -1,0 +1,147 @@
+"""The scripted stage machine of each task: the waypoints the geometry planner follows.
+
+A pure step function: ``scripted_step(task, state, obs, D_S)`` returns the new script state, the next
+TCP pose and the gripper command. It sees only what a planner sees (TCP, grasp pose, goal position),
+whether those come from the twin's ground truth or from perception, so live and replay run the same.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from planning.geometry import cartesian_step, pose_error
+
+__all__ = ["PlannerObservation", "ScriptState", "Phase", "SCRIPTS", "scripted_step"]
+
+REACH_TOLERANCE = 0.002  # m: a waypoint counts as reached within 2 mm...
+REACH_ROT_TOLERANCE = 0.02  # ...and 0.02 rad
+
+
+@dataclass(frozen=True)
+class PlannerObservation:
+    """What the planner knows at one control step."""
+
+    tcp_pose: np.ndarray       # measured TCP pose (4x4)
+    grasp_pose: np.ndarray     # where the TCP grabs or touches the target (4x4)
+    goal_position: np.ndarray  # where the Executing stage ends (3,)
+
+
+@dataclass(frozen=True)
+class ScriptState:
+    """Progress through a task's phases. ``anchor`` is the grasp pose seen when the script started, so
+    waypoints relative to the target's start stay fixed while the target moves."""
+
+    phase: int = 0
+    waited: int = 0
+    anchor: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Phase:
+    name: str
+    target: Callable[[PlannerObservation, np.ndarray], np.ndarray]  # (obs, anchor) -> TCP pose
+    gripper_open: bool
+    wait: int = 0  # > 0: hold for this many steps instead of reaching a waypoint
+
+
+def _up(pose: np.ndarray, dz: float) -> np.ndarray:
+    out = pose.copy()
+    out[2, 3] += dz
+    return out
+
+
+def _at(position: np.ndarray, like: np.ndarray) -> np.ndarray:
+    out = like.copy()
+    out[:3, 3] = position
+    return out
+
+
+def _hold(obs: PlannerObservation, anchor: np.ndarray) -> np.ndarray:
+    return obs.tcp_pose
+
+
+def _arc(fraction: float) -> Callable[[PlannerObservation, np.ndarray], np.ndarray]:
+    """A point on the way from the grasp point to the goal, bowed up like a lever's arc."""
+
+    def target(obs: PlannerObservation, anchor: np.ndarray) -> np.ndarray:
+        a, b = anchor[:3, 3], obs.goal_position
+        chord = float(np.linalg.norm(b - a))
+        p = a + fraction * (b - a)
+        p[2] += 4.0 * fraction * (1.0 - fraction) * 0.11 * chord  # sagitta of a 50° arc: 0.11 chord
+        return _at(p, anchor)
+
+    return target
+
+
+_CLOSE_WAIT, _OPEN_WAIT = 8, 6
+
+SCRIPTS: dict[str, tuple[Phase, ...]] = {
+    "pick_place": (
+        Phase("pre-grasp", lambda o, a: _up(a, 0.08), True),
+        Phase("descend", lambda o, a: o.grasp_pose, True),
+        Phase("grasp", _hold, False, wait=_CLOSE_WAIT),
+        Phase("lift", lambda o, a: _up(a, 0.10), False),
+        Phase("carry", lambda o, a: _up(_at(o.goal_position, a), 0.10), False),
+        Phase("lower", lambda o, a: _up(_at(o.goal_position, a), 0.004), False),
+        Phase("release", _hold, True, wait=_OPEN_WAIT),
+        Phase("retreat", lambda o, a: _up(_at(o.goal_position, a), 0.10), True),
+    ),
+    "drawer_open": (
+        Phase("pre-grasp", lambda o, a: _up(a, 0.06), True),
+        Phase("descend", lambda o, a: o.grasp_pose, True),
+        Phase("grasp", _hold, False, wait=_CLOSE_WAIT),
+        Phase("pull", lambda o, a: _at(o.goal_position, a), False),
+        Phase("release", _hold, True, wait=_OPEN_WAIT),
+    ),
+    "light_switch": (
+        Phase("pre-grasp", lambda o, a: _up(a, 0.06), True),
+        Phase("descend", lambda o, a: o.grasp_pose, True),
+        Phase("grasp", _hold, False, wait=_CLOSE_WAIT),
+        Phase("flip-1", _arc(0.33), False),
+        Phase("flip-2", _arc(0.67), False),
+        Phase("flip-3", _arc(1.0), False),
+        Phase("release", _hold, True, wait=_OPEN_WAIT),
+    ),
+    "button_press": (
+        Phase("pre-touch", lambda o, a: _up(a, 0.06), False),
+        Phase("touch", lambda o, a: o.grasp_pose, False),
+        Phase("press", lambda o, a: _at(o.goal_position, a), False),
+        Phase("hold", _hold, False, wait=_OPEN_WAIT),
+    ),
+    "cube_push": (
+        Phase("pre-touch", lambda o, a: _up(a, 0.08), False),
+        Phase("touch", lambda o, a: a, False),
+        Phase("push", lambda o, a: _at(o.goal_position, a), False),
+        Phase("hold", _hold, False, wait=_OPEN_WAIT),
+    ),
+}
+
+
+def scripted_step(task: str, state: ScriptState, obs: PlannerObservation, step_size: float
+                  ) -> tuple[ScriptState, np.ndarray, bool, str]:
+    """One control step of the scripted planner: (new state, next TCP pose, gripper open, phase name).
+
+    Advances past every waypoint already reached, then steps at most D_S toward the current one.
+    After the last phase it holds the current pose.
+    """
+    try:
+        phases = SCRIPTS[task]
+    except KeyError:
+        raise ValueError(f"no script for task {task!r}; scripted tasks: {', '.join(SCRIPTS)}") from None
+    if state.anchor is None:
+        state = replace(state, anchor=obs.grasp_pose.copy())
+    while state.phase < len(phases):
+        phase = phases[state.phase]
+        if phase.wait:
+            if state.waited < phase.wait:
+                return replace(state, waited=state.waited + 1), obs.tcp_pose, phase.gripper_open, phase.name
+        else:
+            goal = phase.target(obs, state.anchor)
+            dp, dr = pose_error(obs.tcp_pose, goal)
+            if dp > REACH_TOLERANCE or dr > REACH_ROT_TOLERANCE:
+                return state, cartesian_step(obs.tcp_pose, goal, step_size), phase.gripper_open, phase.name
+        state = replace(state, phase=state.phase + 1, waited=0)
+    return state, obs.tcp_pose, phases[-1].gripper_open, "done"

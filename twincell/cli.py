@@ -1,0 +1,125 @@
+"""The ``twincell`` command: one verb per job.
+
+Examples::
+
+    twincell scripted --task all --episodes 100 --no-obstacle
+    twincell scripted --task pick_place --episodes 50 --obstacle bar --motion 2d --json
+    twincell snapshot --task drawer_open --seed 3 -o view.png      # also writes view_depth.png
+    twincell urdf -o jaka_zu3.urdf
+
+Every error twincell raises on purpose becomes one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+from twincell.errors import TwincellError
+
+TASK_NAMES = ("pick_place", "drawer_open", "light_switch", "button_press", "cube_push")
+OBSTACLE_NAMES = ("plate", "plate-large", "bar")
+MOTION_NAMES = ("1d", "2d", "3d")
+
+
+def _choice(kind: str, valid: Sequence[str], allow_all: bool = False):
+    """An argparse type whose error lists the valid names."""
+    names = (*valid, "all") if allow_all else tuple(valid)
+
+    def parse(value: str) -> str:
+        if value not in names:
+            raise argparse.ArgumentTypeError(f"unknown {kind} {value!r}; valid {kind}s: {', '.join(names)}")
+        return value
+
+    parse.__name__ = kind
+    return parse
+
+
+def _add_cell_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--obstacle", type=_choice("obstacle", OBSTACLE_NAMES), default="plate",
+                   help="obstacle shape (default: plate, 10x10x0.3 cm)")
+    p.add_argument("--motion", type=_choice("motion", MOTION_NAMES), default="1d", help="obstacle motion (default: 1d)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode (episode i uses seed+i)")
+
+
+def cmd_scripted(args: argparse.Namespace) -> int:
+    from learn.scripted_run import run_scripted_tasks
+
+    tasks = list(TASK_NAMES) if args.task == "all" else [args.task]
+    report = run_scripted_tasks(tasks, episodes=args.episodes, seed=args.seed,
+                                obstacle=None if args.no_obstacle else args.obstacle, motion=args.motion,
+                                step_size=args.step_size, progress=not args.json)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        obstacle = "none" if args.no_obstacle else f"{args.obstacle} {args.motion}"
+        print(f"geometry planner alone, obstacle: {obstacle}, {args.episodes} episodes per task, seeds {args.seed}..")
+        print(f"{'task':<14}{'success':>9}{'collision':>11}{'overtime':>10}{'mean steps':>12}")
+        for name, row in report["tasks"].items():
+            steps = "-" if row["mean_steps"] is None else f"{row['mean_steps']:.1f}"
+            print(f"{name:<14}{row['success_rate']:>9.1%}{row['collision_rate']:>11.1%}{row['overtime_rate']:>10.1%}{steps:>12}")
+    return 0
+
+
+def cmd_snapshot(args: argparse.Namespace) -> int:
+    from twin.snapshot import save_snapshot
+
+    color, depth = save_snapshot(args.output, task=args.task, obstacle=args.obstacle, motion=args.motion,
+                                 seed=args.seed, width=args.width, height=args.height)
+    print(f"colour: {color}\ndepth:  {depth}")
+    return 0
+
+
+def cmd_urdf(args: argparse.Namespace) -> int:
+    from twin.robot import write_urdf
+
+    print(write_urdf(args.output))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="twincell", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+
+    p = sub.add_parser("scripted", help="run the geometry planner alone and report success, collision, overtime")
+    p.add_argument("--task", type=_choice("task", TASK_NAMES, allow_all=True), required=True)
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--no-obstacle", action="store_true", help="take the obstacle out of the cell")
+    p.add_argument("--step-size", type=float, default=0.037, help="D_S, metres per control step (default 0.037)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_cell_options(p)
+    p.set_defaults(func=cmd_scripted)
+
+    p = sub.add_parser("snapshot", help="render the camera's colour and depth views of the cell to PNG")
+    p.add_argument("--task", type=_choice("task", TASK_NAMES), default="pick_place")
+    p.add_argument("-o", "--output", default="view.png")
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    _add_cell_options(p)
+    p.set_defaults(func=cmd_snapshot)
+
+    p = sub.add_parser("urdf", help="write the generated JAKA Zu3 + gripper URDF for viewers")
+    p.add_argument("-o", "--output", default="jaka_zu3.urdf")
+    p.set_defaults(func=cmd_urdf)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if getattr(args, "episodes", 1) is not None and getattr(args, "episodes", 1) < 1:
+        print("twincell: --episodes must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        return args.func(args)
+    except TwincellError as exc:
+        print(f"twincell {args.verb}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"twincell {args.verb}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
