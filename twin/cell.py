@@ -53,6 +53,7 @@ class CellConfig:
     robot_vertices: int = 6
     obstacle_vertices: int = 9
     distance_noise: float = 0.0  # D_n: standard deviation of the Gaussian noise on D_ro, metres
+    exact_distance: bool = True  # also compute the exact box-box distance (about 0.7 ms a step)
     render: bool = False
     width: int = 640
     height: int = 480
@@ -101,7 +102,7 @@ class CellState:
     goal_position: np.ndarray
     obstacle_pose: np.ndarray | None
     d_ro: float
-    d_ro_exact: float
+    d_ro_exact: float | None  # None when the config turns the exact distance off
     d_gt: float
     d_gp: float
     stage: int
@@ -205,12 +206,10 @@ class Cell:
         loader.set_material(1.5, 1.2, 0.0)  # the fingers and links grip like the objects
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "jaka_zu3.urdf"
-            path.write_text(robot_urdf())
+            path.write_text(robot_urdf(visual=render))
             builders, _, _ = loader.parse(str(path))
         builder = builders[0]
         for link_builder in builder.link_builders:
-            if not render:
-                link_builder.visual_records = []
             # Robot links never collide with each other (group bit 0 in the ignore mask).
             link_builder.collision_groups = [1, 1, 1 << 0, 0]
         robot = builder.build()
@@ -348,7 +347,7 @@ class Cell:
             d_true = distance.vertex_distance(self.robot_key_vertices(poses), self.obstacle_key_vertices())
             d_ro = max(0.0, d_true + float(self._rng.normal(0.0, self.config.distance_noise))) \
                 if self.config.distance_noise > 0 else d_true
-            d_exact = self.exact_distance(poses)
+            d_exact = self.exact_distance(poses) if self.config.exact_distance else None
             obstacle_pose = pose_matrix(self.obstacle.pose)
         else:
             d_ro = d_exact = math.inf
@@ -374,13 +373,18 @@ class Cell:
         )
 
     def _next_stage(self, stage: int, arrived: bool, manipulated: bool, d_gt: float) -> int:
-        """Table 1's stages from the state: Executing while the target is held (or was touched, for
-        touch tasks); Manipulating once the gripper has arrived and while it stays near; else Approaching."""
-        if manipulated or (stage == Stage.EXECUTING and not self.task.grasp):
+        """Table 1's stages from the state, one stage at a time: Approaching until the gripper arrives
+        (D_gt < 3 mm), Manipulating until the target is grabbed with both fingers (or touched), then
+        Executing. Losing a grabbed target drops back to Manipulating, or to Approaching once the
+        gripper is more than 2 cm from it; a touch task stays in Executing."""
+        near = arrived or d_gt < 0.02
+        if stage == Stage.APPROACHING:
+            return Stage.MANIPULATING if arrived or manipulated else Stage.APPROACHING
+        if stage == Stage.MANIPULATING:
+            return Stage.EXECUTING if manipulated else Stage.MANIPULATING if near else Stage.APPROACHING
+        if manipulated or not self.task.grasp:
             return Stage.EXECUTING
-        if arrived or (stage >= Stage.MANIPULATING and d_gt < 0.02):
-            return Stage.MANIPULATING
-        return Stage.APPROACHING
+        return Stage.MANIPULATING if near else Stage.APPROACHING
 
     # -- rendering ------------------------------------------------------------------------------
     def render(self) -> Frame:

@@ -92,7 +92,7 @@ def _origin_xml(xyz: tuple[float, ...], rpy: tuple[float, ...]) -> str:
     return '<origin xyz="{} {} {}" rpy="{} {} {}"/>'.format(*(f"{v:.9g}" for v in (*xyz, *rpy)))
 
 
-def _link_xml(name: str) -> str:
+def _link_xml(name: str, visual: bool) -> str:
     parts = LINK_PARTS[name]
     mass = _MASS[name]
     # Inertia of the first part's bounding box: adequate for a position-driven arm with gravity off.
@@ -102,18 +102,20 @@ def _link_xml(name: str) -> str:
             f'<inertia ixx="{ixx:.6g}" iyy="{iyy:.6g}" izz="{izz:.6g}" ixy="0" ixz="0" iyz="0"/></inertial>']
     for i, p in enumerate(parts):
         color = "{} {} {} 1".format(*p.color)
-        body.append(f'<visual name="{name}_v{i}">{_origin_xml(p.xyz, p.rpy)}<geometry>{_geometry_xml(p, False)}'
-                    f'</geometry><material name="{name}_m{i}"><color rgba="{color}"/></material></visual>')
+        if visual:
+            body.append(f'<visual name="{name}_v{i}">{_origin_xml(p.xyz, p.rpy)}<geometry>{_geometry_xml(p, False)}'
+                        f'</geometry><material name="{name}_m{i}"><color rgba="{color}"/></material></visual>')
         body.append(f'<collision name="{name}_c{i}">{_origin_xml(p.xyz, p.rpy)}<geometry>'
                     f'{_geometry_xml(p, True)}</geometry></collision>')
     return f"<link name={quoteattr(name)}>{''.join(body)}</link>"
 
 
-def robot_urdf() -> str:
-    """The Zu3 + gripper URDF, as text. Revolute joints 1-6, a fixed gripper mount, two prismatic fingers."""
+def robot_urdf(visual: bool = True) -> str:
+    """The Zu3 + gripper URDF, as text. Revolute joints 1-6, a fixed gripper mount, two prismatic fingers.
+    ``visual=False`` leaves out the visual elements, for physics-only scenes that have no renderer."""
     links = ["base_link", *ARM_LINKS, "gripper_base", "finger_left", "finger_right"]
     out = ['<?xml version="1.0"?>', '<robot name="jaka_zu3">']
-    out += [_link_xml(n) for n in links]
+    out += [_link_xml(n, visual) for n in links]
     parent = "base_link"
     for spec, child in zip(zu3.JOINTS, ARM_LINKS):
         out.append(

@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# Set up everything (system packages, .venv, the project) and run the full test suite, rendering included.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+export VK_ICD_FILENAMES=${VK_ICD_FILENAMES:-/usr/share/vulkan/icd.d/lvp_icd.json}
+exec .venv/bin/python -m pytest "$@"

@@ -1,0 +1,48 @@
+"""The command line: JSON output shape, and names that are not valid fail with the valid ones listed."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from twincell.cli import main
+
+
+def test_scripted_json_has_every_task_with_rates(capsys):
+    assert main(["scripted", "--task", "all", "--episodes", "2", "--no-obstacle", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert set(report["tasks"]) == {"pick_place", "drawer_open", "light_switch", "button_press", "cube_push"}
+    for row in report["tasks"].values():
+        assert set(row) >= {"success_rate", "collision_rate", "overtime_rate", "mean_steps"}
+        assert row["success_rate"] + row["collision_rate"] + row["overtime_rate"] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("args, valid", [
+    (["scripted", "--task", "pick"], "pick_place, drawer_open"),
+    (["scripted", "--task", "all", "--obstacle", "disc"], "plate, plate-large, bar"),
+    (["snapshot", "--motion", "4d"], "1d, 2d, 3d"),
+])
+def test_unknown_names_fail_with_the_valid_ones(args, valid):
+    proc = subprocess.run([sys.executable, "-m", "twincell.cli", *args], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert valid in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.render
+def test_snapshot_writes_colour_and_depth_pngs(tmp_path):
+    from PIL import Image
+
+    out = tmp_path / "view.png"
+    assert main(["snapshot", "--task", "button_press", "--seed", "1", "-o", str(out), "--width", "320", "--height", "240"]) == 0
+    colour, depth = Image.open(out), Image.open(tmp_path / "view_depth.png")
+    assert colour.size == depth.size == (320, 240)
+    assert len(np.unique(np.asarray(colour).reshape(-1, 3), axis=0)) > 50  # a scene, not a blank image
+
+
+def test_urdf_verb_writes_the_file(tmp_path, capsys):
+    assert main(["urdf", "-o", str(tmp_path / "r.urdf")]) == 0
+    assert (tmp_path / "r.urdf").read_text().startswith("<?xml")
