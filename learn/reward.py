@@ -1,0 +1,87 @@
+"""The paper's reward (Eqs. 9-16) as a pure function of one step's quantities.
+
+r = α · (R_A + R_O + R_E + R_S0 + R_S1 + R_S2 + R_S3), with
+  R_A = λ1 − D_gt in stages 1 and 2 (Eq. 10),
+  R_O = −max(0, 1 − D_ro/D_F) for D_ro ∈ [D_F/2, D_F], twice that below D_F/2 (Eq. 11),
+  R_E = λ2 + λ3·(λ4 − D_gp) in stage 3 (Eq. 12),
+  and the phase rewards −1 collide, +1 arrive, +5 manipulate, +10 finish (Eqs. 13-16), each paid on
+  the step its event happens. α is the reward factor of §4.2.3.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from twincell.errors import ConfigError
+
+__all__ = ["RewardConfig", "RewardTerms", "StepEvents", "reward_terms", "obstacle_penalty"]
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """λ1..λ4 of §4.2.1, the safety distance D_F (BO result 0.18 m) and the reward factor α."""
+
+    lambda1: float = 0.3
+    lambda2: float = 0.3
+    lambda3: float = 0.1
+    lambda4: float = 1.0
+    d_f: float = 0.18
+    alpha: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("lambda1", "lambda2", "lambda3", "lambda4", "d_f", "alpha"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
+                raise ConfigError(f"reward {name} must be a positive number, got {value!r}")
+
+
+@dataclass(frozen=True)
+class StepEvents:
+    """The events of one step: each phase reward is paid once, on the step it happens."""
+
+    collided: bool = False
+    arrived: bool = False       # P_Arrive: D_gt < 3 mm reached (entering stage 2)
+    manipulated: bool = False   # P_Manipulate: grabbed or touched (entering stage 3)
+    finished: bool = False      # P_Finish: the task's success predicate became true
+
+
+@dataclass(frozen=True)
+class RewardTerms:
+    r_a: float
+    r_o: float
+    r_e: float
+    r_s0: float
+    r_s1: float
+    r_s2: float
+    r_s3: float
+    total: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def obstacle_penalty(d_ro: float, d_f: float) -> float:
+    """R_O (Eq. 11): zero beyond D_F, a linear penalty inside it, doubled inside D_F/2."""
+    base = max(0.0, 1.0 - d_ro / d_f)
+    if d_ro < 0.5 * d_f:
+        return -2.0 * base
+    if d_ro <= d_f:
+        return -base
+    return 0.0
+
+
+def reward_terms(stage: int, d_gt: float, d_gp: float, d_ro: float, events: StepEvents,
+                 config: RewardConfig = RewardConfig()) -> RewardTerms:
+    """Every term of Eq. 9 for one step, and their total scaled by α."""
+    if stage not in (1, 2, 3):
+        raise ConfigError(f"stage must be 1 (approaching), 2 (manipulating) or 3 (executing), got {stage!r}")
+    c = config
+    r_a = c.lambda1 - d_gt if stage in (1, 2) else 0.0
+    r_o = obstacle_penalty(d_ro, c.d_f)
+    r_e = c.lambda2 + c.lambda3 * (c.lambda4 - d_gp) if stage == 3 else 0.0
+    r_s0 = -1.0 if events.collided else 0.0
+    r_s1 = 1.0 if events.arrived else 0.0
+    r_s2 = 5.0 if events.manipulated else 0.0
+    r_s3 = 10.0 if events.finished else 0.0
+    total = c.alpha * (r_a + r_o + r_e + r_s0 + r_s1 + r_s2 + r_s3)
+    return RewardTerms(r_a, r_o, r_e, r_s0, r_s1, r_s2, r_s3, total)

@@ -1,0 +1,49 @@
+"""Each reward term of Eqs. 9-16 against values worked out by hand."""
+
+import math
+
+import pytest
+
+from learn.reward import RewardConfig, StepEvents, obstacle_penalty, reward_terms
+from twincell.errors import ConfigError
+
+CFG = RewardConfig()  # λ = (0.3, 0.3, 0.1, 1), D_F = 0.18, α = 1
+
+
+def test_approach_term_is_lambda1_minus_d_gt_in_stages_1_and_2_only():
+    assert reward_terms(1, d_gt=0.10, d_gp=0.5, d_ro=1.0, events=StepEvents()).r_a == pytest.approx(0.2)
+    assert reward_terms(2, d_gt=0.35, d_gp=0.5, d_ro=1.0, events=StepEvents()).r_a == pytest.approx(-0.05)
+    assert reward_terms(3, d_gt=0.10, d_gp=0.5, d_ro=1.0, events=StepEvents()).r_a == 0.0
+
+
+def test_obstacle_term_has_two_bands_of_d_f():
+    assert obstacle_penalty(0.20, 0.18) == 0.0                        # beyond D_F
+    assert obstacle_penalty(0.18, 0.18) == pytest.approx(0.0)         # at D_F
+    assert obstacle_penalty(0.12, 0.18) == pytest.approx(-(1 - 0.12 / 0.18))      # outer band: -1/3
+    assert obstacle_penalty(0.09, 0.18) == pytest.approx(-0.5)        # at D_F/2: outer band, -(1-0.5)
+    assert obstacle_penalty(0.06, 0.18) == pytest.approx(-2 * (1 - 0.06 / 0.18))  # inner band: -4/3
+    assert obstacle_penalty(0.0, 0.18) == pytest.approx(-2.0)
+    assert obstacle_penalty(math.inf, 0.18) == 0.0                    # no obstacle in the cell
+
+
+def test_executing_term_is_lambda2_plus_lambda3_times_lambda4_minus_d_gp():
+    t = reward_terms(3, d_gt=0.0, d_gp=0.25, d_ro=1.0, events=StepEvents())
+    assert t.r_e == pytest.approx(0.3 + 0.1 * (1.0 - 0.25))  # 0.375
+    assert reward_terms(2, d_gt=0.0, d_gp=0.25, d_ro=1.0, events=StepEvents()).r_e == 0.0
+
+
+def test_phase_rewards_and_total_scaled_by_alpha():
+    events = StepEvents(collided=True, arrived=True, manipulated=True, finished=True)
+    t = reward_terms(3, d_gt=0.0, d_gp=0.0, d_ro=0.06, events=events, config=RewardConfig(alpha=0.5))
+    assert (t.r_s0, t.r_s1, t.r_s2, t.r_s3) == (-1.0, 1.0, 5.0, 10.0)
+    by_hand = 0.0 + (-4 / 3) + (0.3 + 0.1 * 1.0) + (-1 + 1 + 5 + 10)
+    assert t.total == pytest.approx(0.5 * by_hand)
+
+
+def test_bad_parameters_are_refused():
+    with pytest.raises(ConfigError, match="d_f"):
+        RewardConfig(d_f=0.0)
+    with pytest.raises(ConfigError, match="alpha"):
+        RewardConfig(alpha="big")
+    with pytest.raises(ConfigError, match="stage"):
+        reward_terms(4, 0.0, 0.0, 1.0, StepEvents())
