@@ -16,6 +16,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from planning import zu3
+from planning.transforms import rpy_to_matrix
 
 __all__ = ["Part", "LINK_PARTS", "FINGER_JOINTS", "ARM_LINKS", "robot_urdf", "write_urdf", "part_boxes"]
 
@@ -144,21 +145,13 @@ def write_urdf(path: str | Path) -> Path:
     return path
 
 
-def _rpy_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
 def part_boxes(link: str) -> tuple[np.ndarray, np.ndarray]:
     """Collision boxes of a link in its own frame: (k, 4, 4) poses and (k, 3) half extents."""
     parts = LINK_PARTS[link]
     poses = np.tile(np.eye(4), (len(parts), 1, 1))
     half = np.empty((len(parts), 3))
     for i, p in enumerate(parts):
-        poses[i, :3, :3] = _rpy_matrix(p.rpy)
+        poses[i, :3, :3] = rpy_to_matrix(p.rpy)
         poses[i, :3, 3] = p.xyz
         half[i] = np.asarray(p.box_size) / 2
     return poses, half
