@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import os
 import tempfile
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,7 @@ from planning.spline import interpolate_step
 from twin import distance
 from twin.build import Materials, add_box, matrix_pose, pose_matrix
 from twin.obstacle import MOTIONS, OBSTACLE_SHAPES, ObstacleMotion, obstacle_half_extents, sample_motion
-from twin.robot import ARM_LINKS, FINGER_JOINTS, part_boxes, robot_urdf
+from twin.robot import FINGER_JOINTS, part_boxes, robot_urdf
 from twin.tasks import TASKS, Stage, TaskFixture, make_task
 from twincell.errors import ConfigError, RenderingUnavailable, UnknownNameError
 
@@ -111,7 +111,6 @@ class CellState:
     success: bool
     collided: bool
     progress: float
-    extras: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -261,7 +260,8 @@ class Cell:
         self._collided = False
         if self.obstacle is not None:
             self.obstacle.set_pose(sapien.Pose(self.motion.position(0.0)))
-        return self.state()
+        self._state = self._observe()
+        return self._state
 
     def _set_targets(self, q: np.ndarray) -> None:
         for joint, target in zip(self.robot.active_joints, q):
@@ -295,7 +295,8 @@ class Cell:
                 self._collided = self._robot_touches_obstacle()
         self._q_target, self._v_target, self._gripper_open = q_target, v_end, bool(gripper_open)
         self._step += 1
-        return self.state()
+        self._state = self._observe()
+        return self._state
 
     # -- contacts and distances ----------------------------------------------------------------
     def _robot_touches_obstacle(self) -> bool:
@@ -339,6 +340,13 @@ class Cell:
 
     # -- state ----------------------------------------------------------------------------------
     def state(self) -> CellState:
+        """The state after the last ``reset`` or ``step`` (observing has no side effects)."""
+        if self.seed is None:
+            raise ConfigError("call reset(seed) before state()")
+        return self._state
+
+    def _observe(self) -> CellState:
+        """Read the simulator once per control step: D_ro with this step's noise draw, and the stage."""
         poses = self.link_poses()
         qpos = np.asarray(self.robot.qpos, dtype=float)
         tcp = poses["gripper_base"].copy()

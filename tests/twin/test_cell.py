@@ -84,13 +84,17 @@ def test_obstacle_five_cm_away_gives_d_ro_of_five_cm():
 
 
 def test_distance_noise_is_gaussian_with_configured_sigma():
-    cell = Cell(CellConfig(obstacle="plate", distance_noise=0.01))
-    state = cell.reset(5)
-    exact = Cell(CellConfig(obstacle="plate"))
-    exact_state = exact.reset(5)
-    samples = [cell.state().d_ro - exact_state.d_ro for _ in range(400)]
+    noisy, exact = Cell(CellConfig(distance_noise=0.01)), Cell(CellConfig())
+    sn, se = noisy.reset(5), exact.reset(5)
+    samples = []
+    for k in range(300):
+        q = zu3.HOME_Q + 0.05 * np.sin(0.1 * k)
+        sn, se = noisy.step(q, True), exact.step(q, True)
+        samples.append(sn.d_ro - se.d_ro)  # same physics, so the difference is D_n alone
+    assert np.array_equal(sn.qpos, se.qpos)
     assert abs(np.mean(samples)) < 0.002
     assert np.std(samples) == pytest.approx(0.01, rel=0.15)
+    assert noisy.state() is sn  # observing twice draws no new noise
 
 
 def test_box_box_distance_matches_dense_sampling():
