@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import numpy as np
+
 from twincell.errors import ConfigError
 
 __all__ = ["RewardConfig", "RewardTerms", "StepEvents", "reward_terms", "obstacle_penalty"]
@@ -37,7 +39,8 @@ class RewardConfig:
 
 @dataclass(frozen=True)
 class StepEvents:
-    """The events of one step: each phase reward is paid once, on the step it happens."""
+    """The events of one step: each phase reward is paid once, on the step it happens (bools, or
+    boolean arrays with one entry per environment)."""
 
     collided: bool = False
     arrived: bool = False       # P_Arrive: D_gt < 3 mm reached (entering stage 2)
@@ -60,28 +63,31 @@ class RewardTerms:
         return asdict(self)
 
 
-def obstacle_penalty(d_ro: float, d_f: float) -> float:
-    """R_O (Eq. 11): zero beyond D_F, a linear penalty inside it, doubled inside D_F/2."""
-    base = max(0.0, 1.0 - d_ro / d_f)
-    if d_ro < 0.5 * d_f:
-        return -2.0 * base
-    if d_ro <= d_f:
-        return -base
-    return 0.0
+def obstacle_penalty(d_ro, d_f: float):
+    """R_O (Eq. 11): zero beyond D_F, a linear penalty inside it, doubled inside D_F/2.
+    Works on floats and on numpy arrays alike (the vectorised training cell uses arrays)."""
+    d_ro = np.asarray(d_ro, dtype=float)
+    base = np.maximum(0.0, 1.0 - d_ro / d_f)
+    out = np.where(d_ro < 0.5 * d_f, -2.0 * base, np.where(d_ro <= d_f, -base, 0.0))
+    return float(out) if out.ndim == 0 else out
 
 
-def reward_terms(stage: int, d_gt: float, d_gp: float, d_ro: float, events: StepEvents,
-                 config: RewardConfig = RewardConfig()) -> RewardTerms:
-    """Every term of Eq. 9 for one step, and their total scaled by α."""
-    if stage not in (1, 2, 3):
+def reward_terms(stage, d_gt, d_gp, d_ro, events: StepEvents, config: RewardConfig = RewardConfig()) -> RewardTerms:
+    """Every term of Eq. 9 for one step, and their total scaled by α. Scalars give floats; arrays of
+    stages, distances and event flags (one entry per environment) give arrays."""
+    stage_a = np.asarray(stage)
+    if not np.all(np.isin(stage_a, (1, 2, 3))):
         raise ConfigError(f"stage must be 1 (approaching), 2 (manipulating) or 3 (executing), got {stage!r}")
     c = config
-    r_a = c.lambda1 - d_gt if stage in (1, 2) else 0.0
-    r_o = obstacle_penalty(d_ro, c.d_f)
-    r_e = c.lambda2 + c.lambda3 * (c.lambda4 - d_gp) if stage == 3 else 0.0
-    r_s0 = -1.0 if events.collided else 0.0
-    r_s1 = 1.0 if events.arrived else 0.0
-    r_s2 = 5.0 if events.manipulated else 0.0
-    r_s3 = 10.0 if events.finished else 0.0
+    r_a = np.where(stage_a < 3, c.lambda1 - np.asarray(d_gt, dtype=float), 0.0)
+    r_o = np.asarray(obstacle_penalty(d_ro, c.d_f))
+    r_e = np.where(stage_a == 3, c.lambda2 + c.lambda3 * (c.lambda4 - np.asarray(d_gp, dtype=float)), 0.0)
+    r_s0 = np.where(events.collided, -1.0, 0.0)
+    r_s1 = np.where(events.arrived, 1.0, 0.0)
+    r_s2 = np.where(events.manipulated, 5.0, 0.0)
+    r_s3 = np.where(events.finished, 10.0, 0.0)
     total = c.alpha * (r_a + r_o + r_e + r_s0 + r_s1 + r_s2 + r_s3)
-    return RewardTerms(r_a, r_o, r_e, r_s0, r_s1, r_s2, r_s3, total)
+    terms = (r_a, r_o, r_e, r_s0, r_s1, r_s2, r_s3, total)
+    if total.ndim == 0:
+        return RewardTerms(*(float(t) for t in terms))
+    return RewardTerms(*terms)

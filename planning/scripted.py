@@ -14,7 +14,7 @@ import numpy as np
 
 from planning.geometry import cartesian_step, pose_error
 
-__all__ = ["PlannerObservation", "ScriptState", "Phase", "SCRIPTS", "scripted_step"]
+__all__ = ["PlannerObservation", "ScriptState", "Phase", "SCRIPTS", "EXECUTE_PHASE", "scripted_step", "resync"]
 
 REACH_TOLERANCE = 0.002  # m: a waypoint counts as reached within 2 mm...
 REACH_ROT_TOLERANCE = 0.02  # ...and 0.02 rad
@@ -118,6 +118,23 @@ SCRIPTS: dict[str, tuple[Phase, ...]] = {
         Phase("hold", _hold, False, wait=_OPEN_WAIT),
     ),
 }
+
+
+# Index of each script's first Executing phase (after the grab or the touch), for ``resync``.
+EXECUTE_PHASE = {"pick_place": 3, "drawer_open": 3, "light_switch": 3, "button_press": 2, "cube_push": 2}
+_GRASP_TASKS = ("pick_place", "drawer_open", "light_switch")
+
+
+def resync(task: str, state: ScriptState, stage: int, obs: PlannerObservation) -> ScriptState:
+    """Bring the script in line with the cell's stage after another controller (the RL policy) moved
+    the arm: a target grabbed meanwhile skips to the Executing phases; a target let go (or, for a
+    grab task, never grabbed) sends the script back to its first phase from where the target is now."""
+    execute = EXECUTE_PHASE[task]
+    if stage == 3 and state.phase < execute:
+        return ScriptState(phase=execute, anchor=state.anchor)
+    if stage < 3 and state.phase >= execute and task in _GRASP_TASKS:
+        return ScriptState(phase=0, anchor=obs.grasp_pose.copy())
+    return state
 
 
 def scripted_step(task: str, state: ScriptState, obs: PlannerObservation, step_size: float

@@ -23,7 +23,7 @@ from twin import distance
 from twin.build import Materials, add_box, matrix_pose, pose_matrix
 from twin.obstacle import MOTIONS, OBSTACLE_SHAPES, ObstacleMotion, obstacle_half_extents, sample_motion
 from twin.robot import FINGER_JOINTS, part_boxes, robot_urdf
-from twin.tasks import TASKS, Stage, TaskFixture, make_task
+from twin.tasks import TASKS, Stage, TaskFixture, make_task, next_stage
 from twincell.errors import ConfigError, RenderingUnavailable, UnknownNameError
 
 __all__ = ["CellConfig", "CellState", "Cell", "Frame", "CAMERA_EYE", "CAMERA_TARGET", "ensure_vulkan_icd"]
@@ -371,7 +371,7 @@ class Cell:
             manipulated = len(fingers) >= 1
         arrived = d_gt < ARRIVE_DISTANCE
         success = self.task.success()
-        self._stage = self._next_stage(self._stage, arrived, manipulated, d_gt)
+        self._stage = next_stage(self._stage, arrived, manipulated, d_gt, self.task.grasp)
         return CellState(
             step=self._step, time=self.time, qpos=qpos[:6], gripper_width=float(qpos[6] + qpos[7]),
             tcp_pose=tcp, target_pose=self.task.target_pose(), grasp_pose=grasp, goal_position=goal,
@@ -379,20 +379,6 @@ class Cell:
             stage=self._stage, arrived=arrived, manipulated=manipulated, success=success,
             collided=self._collided, progress=self.task.progress(),
         )
-
-    def _next_stage(self, stage: int, arrived: bool, manipulated: bool, d_gt: float) -> int:
-        """Table 1's stages from the state, one stage at a time: Approaching until the gripper arrives
-        (D_gt < 3 mm), Manipulating until the target is grabbed with both fingers (or touched), then
-        Executing. Losing a grabbed target drops back to Manipulating, or to Approaching once the
-        gripper is more than 2 cm from it; a touch task stays in Executing."""
-        near = arrived or d_gt < 0.02
-        if stage == Stage.APPROACHING:
-            return Stage.MANIPULATING if arrived or manipulated else Stage.APPROACHING
-        if stage == Stage.MANIPULATING:
-            return Stage.EXECUTING if manipulated else Stage.MANIPULATING if near else Stage.APPROACHING
-        if manipulated or not self.task.grasp:
-            return Stage.EXECUTING
-        return Stage.MANIPULATING if near else Stage.APPROACHING
 
     # -- rendering ------------------------------------------------------------------------------
     def render(self) -> Frame:

@@ -20,6 +20,7 @@ __all__ = [
     "obstacle_key_vertices",
     "vertex_distance",
     "box_box_distance",
+    "box_box_overlap",
 ]
 
 # Candidate key vertices (link, point in link frame), most collision-prone first; n picks the first n.
@@ -112,6 +113,18 @@ def _overlap(pa, ha, pb, hb) -> np.ndarray:
         proj_b = np.sum(np.abs(np.einsum("kij,ki->kj", rb, ax)) * hb, axis=1)
         separated |= ok & (np.abs(np.einsum("ki,ki->k", t, ax)) > proj_a + proj_b)
     return ~separated
+
+
+def box_box_overlap(pose_a: np.ndarray, half_a: np.ndarray, pose_b: np.ndarray, half_b: np.ndarray) -> np.ndarray:
+    """True where k pairs of oriented boxes intersect. Pairs whose bounding spheres are apart are
+    answered without the separating-axis test, which is what makes many-cell collision checks cheap."""
+    gap = np.linalg.norm(pose_a[:, :3, 3] - pose_b[:, :3, 3], axis=1) - np.linalg.norm(half_a, axis=1) \
+        - np.linalg.norm(half_b, axis=1)
+    out = np.zeros(len(pose_a), dtype=bool)
+    near = np.flatnonzero(gap <= 0.0)
+    if len(near):
+        out[near] = _overlap(pose_a[near], half_a[near], pose_b[near], half_b[near])
+    return out
 
 
 def box_box_distance(pose_a: np.ndarray, half_a: np.ndarray, pose_b: np.ndarray, half_b: np.ndarray) -> np.ndarray:

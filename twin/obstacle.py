@@ -12,7 +12,7 @@ import numpy as np
 
 from twincell.errors import UnknownNameError
 
-__all__ = ["OBSTACLE_SHAPES", "MOTIONS", "ObstacleMotion", "obstacle_half_extents", "sample_motion", "RAIL"]
+__all__ = ["OBSTACLE_SHAPES", "MOTIONS", "ObstacleMotion", "obstacle_half_extents", "sample_motion", "rail_position", "RAIL"]
 
 # Full extents (x, y, z) in metres: the paper's PLA plate and its two variants.
 OBSTACLE_SHAPES: dict[str, tuple[float, float, float]] = {
@@ -49,20 +49,25 @@ class ObstacleMotion:
 
     def position(self, t: float | np.ndarray) -> np.ndarray:
         """Centre position at time(s) t: shape (3,) or (len(t), 3)."""
-        t = np.asarray(t, dtype=float)[..., None]
-        lo, hi = np.asarray(self.low), np.asarray(self.high)
-        span = hi - lo
-        moving = span > 0
-        safe = np.where(moving, span, 1.0)
-        u = np.mod(np.asarray(self.start) - lo + np.asarray(self.velocity) * t, 2 * safe)
-        folded = np.where(u <= safe, u, 2 * safe - u)
-        return np.where(moving, lo + folded, np.asarray(self.start))
+        return rail_position(np.asarray(self.start), np.asarray(self.velocity), np.asarray(self.low),
+                             np.asarray(self.high), np.asarray(t, dtype=float)[..., None])
 
     def velocity_at(self, t: float) -> np.ndarray:
         lo, hi = np.asarray(self.low), np.asarray(self.high)
         span = np.where(hi > lo, hi - lo, 1.0)
         u = np.mod(np.asarray(self.start) - lo + np.asarray(self.velocity) * t, 2 * span)
         return np.where(hi > lo, np.where(u <= span, 1.0, -1.0) * np.asarray(self.velocity), 0.0)
+
+
+def rail_position(start: np.ndarray, velocity: np.ndarray, low: np.ndarray, high: np.ndarray,
+                  t: np.ndarray) -> np.ndarray:
+    """The triangle wave of ``ObstacleMotion.position``, broadcast over any leading dims (many cells at once)."""
+    span = high - low
+    moving = span > 0
+    safe = np.where(moving, span, 1.0)
+    u = np.mod(start - low + velocity * t, 2 * safe)
+    folded = np.where(u <= safe, u, 2 * safe - u)
+    return np.where(moving, low + folded, start)
 
 
 def sample_motion(motion: str, rng: np.random.Generator) -> ObstacleMotion:

@@ -18,7 +18,7 @@ import sapien
 from twin.build import Materials, add_box, add_cylinder, pose_matrix
 from twincell.errors import UnknownNameError
 
-__all__ = ["TASKS", "TARGET_REGION", "TaskFixture", "make_task", "Stage", "down_pose"]
+__all__ = ["TASKS", "TARGET_REGION", "TaskFixture", "make_task", "Stage", "down_pose", "next_stage"]
 
 TARGET_REGION = ((0.35, 0.45), (-0.20, 0.20))
 FINGERTIP_BELOW_TCP = 0.01  # fingertips reach 1 cm past the TCP
@@ -31,6 +31,23 @@ class Stage:
     MANIPULATING = 2
     EXECUTING = 3
     NAMES = {1: "approaching", 2: "manipulating", 3: "executing"}
+
+
+def next_stage(stage, arrived, manipulated, d_gt, grasp_task: bool):
+    """Table 1's stages from the state, one stage at a time: Approaching until the gripper arrives
+    (D_gt < 3 mm), Manipulating until the target is grabbed with both fingers (or touched), then
+    Executing. Losing a grabbed target drops back to Manipulating, or to Approaching once the gripper
+    is more than 2 cm from it; a touch task stays in Executing. Scalars or arrays (one per cell)."""
+    stage, arrived, manipulated = np.asarray(stage), np.asarray(arrived), np.asarray(manipulated)
+    near = arrived | (np.asarray(d_gt) < 0.02)
+    from_1 = np.where(arrived | manipulated, Stage.MANIPULATING, Stage.APPROACHING)
+    from_2 = np.where(manipulated, Stage.EXECUTING, np.where(near, Stage.MANIPULATING, Stage.APPROACHING))
+    if grasp_task:
+        from_3 = np.where(manipulated, Stage.EXECUTING, np.where(near, Stage.MANIPULATING, Stage.APPROACHING))
+    else:
+        from_3 = np.full_like(stage, Stage.EXECUTING)
+    out = np.where(stage == Stage.APPROACHING, from_1, np.where(stage == Stage.MANIPULATING, from_2, from_3))
+    return int(out) if out.ndim == 0 else out
 
 
 def down_pose(position, yaw: float = 0.0) -> np.ndarray:

@@ -79,6 +79,54 @@ def cmd_urdf(args: argparse.Namespace) -> int:
     return 0
 
 
+def _env_config(args: argparse.Namespace, task: str):
+    from learn.envs import EnvConfig
+    from learn.reward import RewardConfig
+
+    return EnvConfig(task=task, mode=args.mode, obstacle=args.obstacle, motion=args.motion, d_t=args.d_t,
+                     d_s=args.d_s, reward=RewardConfig(d_f=args.d_f, alpha=args.reward_factor))
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from learn.train import TrainConfig, train
+
+    config = TrainConfig(env=_env_config(args, args.task), algo=args.algo, steps=args.steps, seed=args.seed,
+                         backend=args.backend, n_envs=args.n_envs if args.n_envs else (64 if args.backend == "kinematic" else 2))
+    summary = train(config, args.output, progress=not args.json, command="twincell " + " ".join(sys.argv[1:]))
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"trained {summary['algo']} ({summary['mode']}) for {summary['task']}: {summary['cell_steps']:,} cell steps, "
+              f"{summary['wall_clock_s']:.0f} s\npolicy: {summary['policy']}\nlearning curve: {args.output}/learning_curve.png")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from learn.evaluate import evaluate
+    from learn.shipped import shipped_policy
+
+    policy = args.policy or shipped_policy(args.task)
+    result = evaluate(policy, _env_config(args, args.task), episodes=args.episodes, seed=args.seed,
+                      workers=args.workers, progress=not args.json)
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    steps = "-" if result["mean_steps"] is None else f"{result['mean_steps']:.1f} ± {result['steps_se'] or 0:.1f}"
+    print(f"{'task':<14}{'episodes':>9}{'success':>17}{'mean steps':>16}{'collision':>11}{'overtime':>10}")
+    print(f"{result['task']:<14}{result['episodes']:>9}{result['success_rate']:>9.1%} ± {result['success_se']:.1%}"
+          f"{steps:>16}{result['collision_rate']:>11.1%}{result['overtime_rate']:>10.1%}")
+    return 0
+
+
+def _add_planner_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mode", choices=("adaptive", "pure"), default="adaptive",
+                   help="adaptive: geometry while D_ro > D_T, the policy otherwise; pure: the policy always")
+    p.add_argument("--d-t", type=float, default=0.29, help="switch distance D_T, metres (default 0.29)")
+    p.add_argument("--d-f", type=float, default=0.18, help="safety distance D_F of the reward, metres (default 0.18)")
+    p.add_argument("--d-s", type=float, default=0.037, help="step size D_S (default 0.037)")
+    p.add_argument("--reward-factor", type=float, default=1.0, help="reward factor α (default 1)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="twincell", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
@@ -99,6 +147,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=480)
     _add_cell_options(p)
     p.set_defaults(func=cmd_snapshot)
+
+    p = sub.add_parser("train", help="train a policy with stable-baselines3 (PPO with the paper's settings, or SAC)")
+    p.add_argument("--task", type=_choice("task", TASK_NAMES), required=True)
+    p.add_argument("--algo", choices=("ppo", "sac"), default="ppo")
+    p.add_argument("--steps", type=int, default=1_000_000, help="budget in cell steps (geometry steps count)")
+    p.add_argument("--backend", choices=("kinematic", "twin"), default="kinematic",
+                   help="kinematic: the vectorised state-based cell (fast); twin: the SAPIEN cell, one process per env")
+    p.add_argument("--n-envs", type=int, default=0, help="parallel environments (default 64 kinematic, 2 twin)")
+    p.add_argument("-o", "--output", required=True, help="run folder")
+    p.add_argument("--json", action="store_true")
+    _add_planner_options(p)
+    _add_cell_options(p)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate a policy in the SAPIEN twin with the paper's metrics (Table 2)")
+    p.add_argument("--task", type=_choice("task", TASK_NAMES), required=True)
+    p.add_argument("--policy", help="policy file (default: the shipped policy of the task)")
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--workers", type=int, default=2, help="evaluation processes (default 2)")
+    p.add_argument("--json", action="store_true")
+    _add_planner_options(p)
+    _add_cell_options(p)
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("urdf", help="write the generated JAKA Zu3 + gripper URDF for viewers")
     p.add_argument("-o", "--output", default="jaka_zu3.urdf")

@@ -1,0 +1,127 @@
+"""The adaptive controller's pure pieces, shared by the training environment, evaluation and the live
+planner node: the observation of Eq. 5, the RL action of Eq. 6 turned into a TCP goal, the geometry
+planner's command, and the TCP goal turned into joint targets by the closed-form IK.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from planning import zu3
+from planning.kinematics import ik_tcp_nearest
+from planning.scripted import PlannerObservation, ScriptState, resync, scripted_step
+from planning.transforms import apply_delta, matrix_to_rotvec
+from twin.cell import CellState
+from twin.tasks import down_pose
+
+__all__ = ["OBS_DIM", "ACT_DIM", "WORKSPACE_LOW", "WORKSPACE_HIGH", "observation", "observation_batch", "rl_goal",
+           "rl_goal_batch", "GeometryController", "joint_command", "joint_step_ok", "MAX_JOINT_STEP"]
+
+OBS_DIM = 24  # Eq. 5: P_g (6), P_t (6), P_o (6), P_p (3), D_ro, D_gt, D_gp
+ACT_DIM = 7   # Eq. 6: Δx, Δy, Δz, ΔRx, ΔRy, ΔRz, gripper
+# A safety envelope for the TCP: above the table, inside the cell.
+WORKSPACE_LOW = np.array([0.10, -0.50, 0.012])
+WORKSPACE_HIGH = np.array([0.65, 0.50, 0.55])
+# The policy avoids; the geometry planner manipulates. Below this height the policy may only raise the
+# TCP straight up (no lower, no sideways), so that avoidance never drags the gripper through the
+# fixtures and the objects on the table.
+RL_FLOOR = 0.10
+_CENTRE = np.array([0.35, 0.0, 0.15])
+_SCALE = 0.3  # metres to about unit range
+_DOWN = down_pose(np.zeros(3))[:3, :3]
+_NO_OBSTACLE = np.array([0.35, 0.0, 1.0])  # where an absent obstacle 'is': far above the cell
+
+
+def _pose6(pose: np.ndarray, down: bool = True) -> np.ndarray:
+    """Position (centred, scaled) and orientation as a rotation vector, relative to pointing down for
+    gripper-like poses (``down``), so that the usual poses sit near zero and far from the rotation
+    vector's π wrap. Batched over (..., 4, 4)."""
+    rel = np.swapaxes(_DOWN, -1, -2) @ pose[..., :3, :3] if down else pose[..., :3, :3]
+    return np.concatenate([(pose[..., :3, 3] - _CENTRE) / _SCALE, matrix_to_rotvec(rel) / np.pi], axis=-1)
+
+
+def observation_batch(tcp_pose: np.ndarray, target_pose: np.ndarray, obstacle_pose: np.ndarray | None,
+                      goal_position: np.ndarray, d_ro: np.ndarray, d_gt: np.ndarray, d_gp: np.ndarray) -> np.ndarray:
+    """Eq. 5 for N cells at once: P_g, P_t, P_o, P_p, then D_ro, D_gt, D_gp in units of 0.3 m, clipped
+    to [0, 3]. An absent obstacle sits far above the cell."""
+    n = len(tcp_pose)
+    if obstacle_pose is None:
+        obstacle = np.tile(np.concatenate([(_NO_OBSTACLE - _CENTRE) / _SCALE, np.zeros(3)]), (n, 1))
+    else:
+        obstacle = _pose6(obstacle_pose, down=False)
+    distances = np.clip(np.stack([d_ro, d_gt, d_gp], axis=-1) / _SCALE, 0.0, 3.0)
+    return np.concatenate([_pose6(tcp_pose), _pose6(target_pose), obstacle, (goal_position - _CENTRE) / _SCALE,
+                           distances], axis=-1).astype(np.float32)
+
+
+def observation(state: CellState) -> np.ndarray:
+    """Eq. 5 for one cell state (see ``observation_batch``). P_t is the target's grasp pose: where and
+    how the gripper must meet the target (a cube's yaw, a handle's position), the same for every task."""
+    obstacle = None if state.obstacle_pose is None else state.obstacle_pose[None]
+    return observation_batch(state.tcp_pose[None], state.grasp_pose[None], obstacle, state.goal_position[None],
+                             np.array([state.d_ro]), np.array([state.d_gt]), np.array([state.d_gp]))[0]
+
+
+def rl_goal_batch(tcp_pose: np.ndarray, action: np.ndarray, d_s: float,
+                  holding: np.ndarray | bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 6-8 for N cells: actions in [-1, 1]^7 scaled to ±D_S metres and ±D_S radians about the TCP,
+    applied to the measured TCP poses and kept in the workspace envelope; the last entry opens (> 0).
+    An interlock keeps the gripper closed while it ``holding`` a grabbed target (stage Executing of a
+    grab task): the avoiding policy never drops the part it carries."""
+    a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
+    goal = apply_delta(tcp_pose, a[..., :3] * d_s, a[..., 3:6] * d_s)
+    goal[..., :3, 3] = np.clip(goal[..., :3, 3], WORKSPACE_LOW, WORKSPACE_HIGH)
+    low = tcp_pose[..., 2, 3] < RL_FLOOR - 0.01  # a centimetre of slack for the twin's tracking error
+    goal[..., 2, 3] = np.maximum(goal[..., 2, 3], np.minimum(tcp_pose[..., 2, 3], RL_FLOOR))
+    goal[low, :2, 3] = tcp_pose[low, :2, 3]
+    goal[low, :3, :3] = tcp_pose[low, :3, :3]
+    return goal, (a[..., 6] > 0.0) & ~np.asarray(holding)
+
+
+def rl_goal(state: CellState, action: np.ndarray, d_s: float, grasp_task: bool) -> tuple[np.ndarray, bool]:
+    """``rl_goal_batch`` for one cell state."""
+    holding = np.array([grasp_task and state.stage == 3])
+    goal, gripper_open = rl_goal_batch(state.tcp_pose[None], np.asarray(action)[None], d_s, holding)
+    return goal[0], bool(gripper_open[0])
+
+
+@dataclass
+class GeometryController:
+    """The scripted stage machine with the straight-line planner, resynchronised with the stage each
+    time it takes over again."""
+
+    task: str
+    d_s: float
+    script: ScriptState = ScriptState()
+
+    def command(self, state: CellState) -> tuple[np.ndarray, bool, str]:
+        return self.command_from(state.tcp_pose, state.grasp_pose, state.goal_position, state.stage)
+
+    def command_from(self, tcp_pose: np.ndarray, grasp_pose: np.ndarray, goal_position: np.ndarray,
+                     stage: int) -> tuple[np.ndarray, bool, str]:
+        """The next TCP goal, gripper command and phase name."""
+        obs = PlannerObservation(tcp_pose, grasp_pose, goal_position)
+        self.script = resync(self.task, self.script, int(stage), obs)
+        self.script, goal, gripper_open, phase = scripted_step(self.task, self.script, obs, self.d_s)
+        return goal, gripper_open, phase
+
+
+# The most a joint may move in one 50 ms control step: twice its rated speed. A nearer IK solution
+# that still needs more is another branch (a wrist or elbow flip), which the arm must not swing to.
+MAX_JOINT_STEP = 2.0 * zu3.VELOCITY / 20.0
+
+
+def joint_step_ok(q_new: np.ndarray, q_current: np.ndarray) -> np.ndarray:
+    """True where the move from q_current to q_new stays within ``MAX_JOINT_STEP`` on every joint."""
+    return np.all(np.abs(np.asarray(q_new) - np.asarray(q_current)) <= MAX_JOINT_STEP, axis=-1)
+
+
+def joint_command(tcp_goal: np.ndarray, q_current: np.ndarray) -> np.ndarray | None:
+    """Joint targets for a TCP goal, nearest the current joints; None when the goal is unreachable or
+    only reachable by swinging to another IK branch."""
+    result = ik_tcp_nearest(tcp_goal, q_current)
+    if not result.reachable or not joint_step_ok(result.q, q_current):
+        return None
+    return result.q

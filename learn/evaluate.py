@@ -1,0 +1,118 @@
+"""Evaluation with the paper's metrics (Table 2): success rate ± standard error, mean completion steps
+of the successful episodes ± standard error, collision and overtime rates.
+
+Evaluation cell seeds start at ``TRAIN_SEED_LIMIT``, so they never overlap the training seeds.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+from tqdm import tqdm
+
+from learn.envs import TRAIN_SEED_LIMIT, EnvConfig, TwinCellEnv
+from learn.episodes import EpisodeOutcome, summarize
+
+__all__ = ["eval_seeds", "run_policy_episode", "evaluate"]
+
+
+def eval_seeds(seed: int, episodes: int) -> list[int]:
+    return [TRAIN_SEED_LIMIT + seed * 100_000 + i for i in range(episodes)]
+
+
+def run_policy_episode(env: TwinCellEnv, policy, cell_seed: int, stochastic: bool = True) -> EpisodeOutcome:
+    """One whole episode: the geometry planner while D_ro > D_T (adaptive) and the policy otherwise; the
+    policy's action noise comes from a generator seeded by the episode."""
+    import numpy as np
+
+    rng = np.random.default_rng(cell_seed) if stochastic else None
+    obs, info = env.reset(options={"cell_seed": cell_seed})
+    done = info["done_before_rl"]
+    while not done:
+        obs, _, terminated, truncated, info = env.step(policy.act(obs, rng))
+        done = terminated or truncated
+    return EpisodeOutcome(task=env.config.task, seed=cell_seed, steps=info["episode_steps"], success=info["success"],
+                          collision=info["collision"], overtime=info["overtime"], ik_failures=info["ik_failures"])
+
+
+def _worker(args: tuple[dict, str | None, list[int]]) -> list[EpisodeOutcome]:
+    import torch
+
+    from learn.policy import load_policy
+
+    torch.set_num_threads(1)
+    config, policy_path, seeds = args
+    env_config = EnvConfig.from_dict(config)
+    policy = load_policy(policy_path, env_config.task)
+    env = TwinCellEnv(env_config)
+    return [run_policy_episode(env, policy, s) for s in seeds]
+
+
+def evaluate(policy_path: str | Path, config: EnvConfig, episodes: int = 200, seed: int = 0, workers: int = 2,
+             progress: bool = True) -> dict:
+    """Run ``episodes`` fresh-seed episodes in ``workers`` processes and summarise them like Table 2."""
+    seeds = eval_seeds(seed, episodes)
+    chunks = [seeds[i:i + 10] for i in range(0, len(seeds), 10)]
+    jobs = [(config.to_dict(), str(policy_path), chunk) for chunk in chunks]
+    outcomes: list[EpisodeOutcome] = []
+    bar = tqdm(total=episodes, desc=f"eval {config.task}", unit="ep", disable=not progress, leave=False)
+    if workers <= 1:
+        for job in jobs:
+            outcomes += _worker(job)
+            bar.update(len(job[2]))
+    else:
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+            for result in pool.map(_worker, jobs):
+                outcomes += result
+                bar.update(len(result))
+    bar.close()
+    summary = summarize(outcomes)
+    return {"task": config.task, **summary}
+
+
+NOISE = 0.0
+
+
+def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int = 200, seed: int = 0) -> dict:
+    """The same episodes (same cell seeds) in the kinematic training cell, all at once: how far the
+    twin's result is from what the policy was trained to do."""
+    import numpy as np
+    import torch
+
+    from learn.control import GeometryController, observation_batch, rl_goal_batch
+    from learn.kinematic_cell import KinematicCell
+    from learn.policy import load_policy
+
+    policy = load_policy(policy_path, config.task)
+    seeds = np.array(eval_seeds(seed, episodes))
+    cell = KinematicCell(config.task, episodes, obstacle=config.obstacle, motion=config.motion,
+                         distance_noise=config.distance_noise)
+    cell.rng = np.random.default_rng(seed)
+    cell.reset(np.ones(episodes, bool), seeds)
+    controllers = [GeometryController(config.task, config.d_s) for _ in range(episodes)]
+    done = np.zeros(episodes, bool)
+    outcomes: list[EpisodeOutcome | None] = [None] * episodes
+    s = cell.observe()
+    while not done.all():
+        obs = observation_batch(s.tcp_pose, s.grasp_pose, s.obstacle_pose, s.goal_position, s.d_ro, s.d_gt, s.d_gp)
+        with torch.no_grad():
+            action = policy.actor(torch.from_numpy(obs)).numpy()
+        if NOISE:
+            action = action + NOISE * np.random.default_rng(int(s.step.sum())).normal(size=action.shape)
+        action = np.clip(action, -1, 1)
+        goal, grip = rl_goal_batch(s.tcp_pose, action, config.d_s, cell.grasp_task & (s.stage == 3))
+        geometry = (s.d_ro > config.d_t) if config.mode == "adaptive" else np.zeros(episodes, bool)
+        for i in np.flatnonzero(geometry & ~done):
+            goal[i], grip[i], _ = controllers[i].command_from(s.tcp_pose[i], s.grasp_pose[i], s.goal_position[i],
+                                                              s.stage[i])
+        cell.step(~done, goal, grip)
+        s = cell.observe(~done)
+        finished = ~done & (s.success | s.collided | (s.step >= config.max_steps))
+        for i in np.flatnonzero(finished):
+            outcomes[i] = EpisodeOutcome(task=config.task, seed=int(seeds[i]), steps=int(s.step[i]),
+                                         success=bool(s.success[i]), collision=bool(s.collided[i] and not s.success[i]),
+                                         overtime=bool(not (s.success[i] or s.collided[i])))
+        done |= finished
+    return {"task": config.task, **summarize(outcomes)}

@@ -1,0 +1,143 @@
+"""The state-based training environment: N kinematic cells as one stable-baselines3 VecEnv.
+
+Same observation (Eq. 5), action (Eq. 6), reward (Eqs. 9-16), adaptive switch and semi-MDP as
+``learn.envs.TwinCellEnv``, over ``learn.kinematic_cell.KinematicCell`` instead of SAPIEN, so that a
+million cell steps of training fit in minutes on two cores. Policies trained here are evaluated in
+the SAPIEN twin.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import VecEnv
+
+from learn.control import ACT_DIM, OBS_DIM, GeometryController, observation_batch, rl_goal_batch
+from learn.envs import TRAIN_SEED_LIMIT, EnvConfig
+from learn.kinematic_cell import BatchState, KinematicCell
+from learn.reward import StepEvents, reward_terms
+
+__all__ = ["FastVecEnv"]
+
+
+class FastVecEnv(VecEnv):
+    """``num_envs`` kinematic cells; each agent step runs the policy's cell step and then the geometry
+    planner's steps until D_ro ≤ D_T again (adaptive mode), counting every cell step."""
+
+    def __init__(self, config: EnvConfig, num_envs: int = 16, seed: int = 0) -> None:
+        self.config = config
+        self.render_mode = None
+        self.cell = KinematicCell(config.task, num_envs, obstacle=config.obstacle, motion=config.motion,
+                                  distance_noise=config.distance_noise)
+        self.cell.rng = np.random.default_rng(seed + 7919)
+        super().__init__(num_envs, spaces.Box(-5.0, 5.0, (OBS_DIM,), np.float32),
+                         spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32))
+        self._episode_seeds = np.random.default_rng(seed)
+        self.controllers = [GeometryController(config.task, config.d_s) for _ in range(num_envs)]
+        self.returns = np.zeros(num_envs)
+        self.cell_steps = np.zeros(num_envs, int)
+        self.skipped_episodes = 0
+        self._actions: np.ndarray | None = None
+
+    # -- cell steps ----------------------------------------------------------------------------
+    def _advance(self, rows: np.ndarray, goal: np.ndarray, gripper_open: np.ndarray, before: BatchState,
+                 reward: np.ndarray) -> BatchState:
+        self.cell.step(rows, goal, gripper_open)
+        after = self.cell.observe(rows)
+        events = StepEvents(collided=after.collided & ~before.collided,
+                            arrived=(after.stage >= 2) & (before.stage == 1),
+                            manipulated=(after.stage == 3) & (before.stage < 3), finished=after.success)
+        r = reward_terms(after.stage, after.d_gt, after.d_gp, after.d_ro, events, self.config.reward).total
+        reward += np.where(rows, r, 0.0)
+        self.cell_steps += rows
+        return after
+
+    def _finished(self, state: BatchState) -> np.ndarray:
+        return state.success | state.collided | (state.step >= self.config.max_steps)
+
+    def _geometry(self, rows: np.ndarray, state: BatchState, reward: np.ndarray) -> BatchState:
+        """Geometry steps for ``rows`` while D_ro > D_T (all of an episode in no-RL modes never happens:
+        in pure mode the policy acts on every step)."""
+        if self.config.mode == "pure":
+            return state
+        while True:
+            geo = rows & ~self._finished(state) & (state.d_ro > self.config.d_t)
+            if not geo.any():
+                return state
+            goal = np.repeat(np.eye(4)[None], self.num_envs, axis=0)
+            grip = np.ones(self.num_envs, bool)
+            for i in np.flatnonzero(geo):
+                goal[i], grip[i], _ = self.controllers[i].command_from(
+                    state.tcp_pose[i], state.grasp_pose[i], state.goal_position[i], state.stage[i])
+            state = self._advance(geo, goal, grip, state, reward)
+
+    def _start(self, rows: np.ndarray) -> BatchState:
+        """New episodes in ``rows``, rolled by the geometry planner to the policy's first decision;
+        episodes that end before the policy is ever asked are replaced (nothing to learn from them)."""
+        state = self.cell.observe()
+        while rows.any():
+            seeds = self._episode_seeds.integers(TRAIN_SEED_LIMIT, size=int(rows.sum()))
+            self.cell.reset(rows, seeds)
+            for i in np.flatnonzero(rows):
+                self.controllers[i] = GeometryController(self.config.task, self.config.d_s)
+            self.returns[rows] = 0.0
+            self.cell_steps[rows] = 0
+            state = self._geometry(rows, self.cell.observe(rows), np.zeros(self.num_envs))
+            rows = rows & self._finished(state)
+            self.skipped_episodes += int(rows.sum())
+        return state
+
+    def _obs(self, s: BatchState) -> np.ndarray:
+        return observation_batch(s.tcp_pose, s.grasp_pose, s.obstacle_pose, s.goal_position, s.d_ro, s.d_gt, s.d_gp)
+
+    # -- VecEnv API ------------------------------------------------------------------------------
+    def reset(self):
+        seeds = [s for s in self._seeds if s is not None] if self._seeds else []
+        if seeds:
+            self._episode_seeds = np.random.default_rng(seeds[0])
+        self._reset_seeds()
+        return self._obs(self._start(np.ones(self.num_envs, bool)))
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions)
+
+    def step_wait(self):
+        before = self.cell.observe()
+        reward = np.zeros(self.num_envs)
+        steps_before = self.cell_steps.copy()
+        everyone = np.ones(self.num_envs, bool)
+        goal, grip = rl_goal_batch(before.tcp_pose, self._actions, self.config.d_s,
+                                   self.cell.grasp_task & (before.stage == 3))
+        state = self._advance(everyone, goal, grip, before, reward)
+        state = self._geometry(everyone, state, reward)
+        self.returns += reward
+        done = self._finished(state)
+        infos = [{"step_cell_steps": int(self.cell_steps[i] - steps_before[i])} for i in range(self.num_envs)]
+        obs = self._obs(state)
+        if done.any():
+            for i in np.flatnonzero(done):
+                infos[i].update({
+                    "terminal_observation": obs[i], "success": bool(state.success[i]),
+                    "collision": bool(state.collided[i] and not state.success[i]),
+                    "overtime": bool(not (state.success[i] or state.collided[i])),
+                    "TimeLimit.truncated": bool(not (state.success[i] or state.collided[i])),
+                    "episode": {"r": float(self.returns[i]), "l": int(self.cell_steps[i])},
+                })
+            state = self._start(done)
+            obs = self._obs(state)
+        return obs, reward.astype(np.float32), done, infos
+
+    def close(self) -> None:
+        pass
+
+    def get_attr(self, attr_name, indices=None):
+        return [getattr(self, attr_name)] * len(self._get_indices(indices))
+
+    def set_attr(self, attr_name, value, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+        raise AttributeError(f"FastVecEnv has no per-environment method {method_name!r}")
+
+    def env_is_wrapped(self, wrapper_class, indices=None):
+        return [False] * len(self._get_indices(indices))

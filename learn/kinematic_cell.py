@@ -1,0 +1,331 @@
+"""A vectorised kinematic model of the cell for fast training: N cells stepped at once in numpy.
+
+The arm goes exactly where IK puts it (the twin's stiff drives track to well under a millimetre), the
+obstacle follows the same rail function as the twin, D_ro uses the same key vertices, and collision is
+the robot's collision boxes against the obstacle box. The fixtures are modelled kinematically: a grabbed
+object rides with the gripper, the drawer opens as far as the gripper pulls it, the switch follows the
+gripper around its pivot, the button goes down under the fingertips, the cube is pushed ahead of the
+fingers. Evaluation runs in the SAPIEN twin; this model exists so that training fits the budget.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from learn.control import joint_step_ok
+from planning import zu3
+from planning.kinematics import fk_frames, ik_nearest_batch, tcp_to_flange
+from twin import distance
+from twin.obstacle import OBSTACLE_SHAPES, RAIL, SPEED_RANGE, rail_position
+from twin.robot import FINGER_BASE_Z, part_boxes
+from twin.tasks import (BICYL_HALF_HEIGHT, CUBE_HALF, FINGERTIP_BELOW_TCP, TARGET_REGION, ButtonPress, CubePush,
+                        DrawerOpen, LightSwitch, Stage, next_stage)
+
+__all__ = ["KinematicCell", "BatchState"]
+
+_DT = 0.05
+_FINGER_SPEED = 0.008  # m per control step, about the twin's finger drive
+_GRASP_TOLERANCE = 0.004
+_AXES = {"1d": ("y",), "2d": ("x", "y"), "3d": ("x", "y", "z")}
+
+
+def _down_poses(position: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    m = np.zeros((len(position), 4, 4))
+    m[:, 0, 0], m[:, 0, 1], m[:, 1, 0], m[:, 1, 1], m[:, 2, 2], m[:, 3, 3] = c, s, s, -c, -1.0, 1.0
+    m[:, :3, 3] = position
+    return m
+
+
+@dataclass
+class BatchState:
+    """What the env needs of N cells after a step (arrays, one row per cell)."""
+
+    tcp_pose: np.ndarray
+    grasp_pose: np.ndarray
+    goal_position: np.ndarray
+    obstacle_pose: np.ndarray | None
+    d_ro: np.ndarray
+    d_gt: np.ndarray
+    d_gp: np.ndarray
+    stage: np.ndarray
+    success: np.ndarray
+    collided: np.ndarray
+    step: np.ndarray
+    q: np.ndarray
+
+
+class KinematicCell:
+    """N kinematic cells of one task; ``reset(rows, seeds)`` and ``step(rows, tcp_goals, gripper_open)``."""
+
+    def __init__(self, task: str, n: int, obstacle: str | None = "plate", motion: str = "1d",
+                 distance_noise: float = 0.0, robot_vertices: int = 6, obstacle_vertices: int = 9) -> None:
+        self.task, self.n, self.motion = task, n, motion
+        self.grasp_task = task in ("pick_place", "drawer_open", "light_switch")
+        self.obstacle = obstacle
+        self.half = np.asarray(OBSTACLE_SHAPES[obstacle]) / 2 if obstacle else None
+        self.noise = distance_noise
+        self.obstacle_vertices = obstacle_vertices
+        self.key_points = distance.robot_key_points(robot_vertices)
+        # One (link, box pose in link) entry per collision box of the distal links.
+        self._box_parts, halves = [], []
+        for name in ("link_1", "link_2", "link_3", "link_4", "link_5", "link_6", "gripper_base", "finger_left",
+                     "finger_right"):
+            local, half = part_boxes(name)
+            self._box_parts += [(name, local[k], half[k]) for k in range(len(local))]
+            halves += list(half)
+        self._box_halves = np.array(halves)
+        z = np.zeros
+        self.q = np.tile(zu3.HOME_Q, (n, 1))
+        self.finger = np.full(n, zu3.FINGER_TRAVEL)
+        self.open_cmd = np.ones(n, bool)
+        self.t, self.steps = z(n), z(n, int)
+        self.start, self.vel, self.low, self.high = z((n, 3)), z((n, 3)), z((n, 3)), z((n, 3))
+        self.target, self.yaw, self.goal = z((n, 3)), z(n), z((n, 3))
+        self.half_height = np.full(n, CUBE_HALF)
+        self.is_cube = np.ones(n, bool)
+        self.held = z(n, bool)
+        self.prev_x = z(n)  # TCP x before the step, for the push
+        self.fallen = z(n, bool)
+        self.offset = z((n, 3))
+        self.value = z(n)  # drawer opening, switch tilt, button depression
+        self.stage = np.full(n, Stage.APPROACHING)
+        self.collided, self.success = z(n, bool), z(n, bool)
+        self.rng = np.random.default_rng(0)
+        self._cache: BatchState | None = None
+        if obstacle is not None:
+            k = math.isqrt(obstacle_vertices)
+            if k * k != obstacle_vertices:
+                distance.obstacle_key_vertices(np.eye(4), np.ones(3), obstacle_vertices)  # raises the clear error
+            s = np.linspace(-1, 1, k) if k > 1 else np.zeros(1)
+            gx, gy = np.meshgrid(s * self.half[0], s * self.half[1], indexing="ij")
+            self._grid = np.stack([gx.ravel(), gy.ravel(), np.full(k * k, self.half[2])], axis=1)
+
+    # -- episodes -----------------------------------------------------------------------------
+    def reset(self, rows: np.ndarray, seeds: np.ndarray) -> None:
+        for i, seed in zip(np.flatnonzero(rows), seeds):
+            rng = np.random.default_rng(int(seed))
+            (x0, x1), (y0, y1) = TARGET_REGION
+            xy = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
+            self._place(i, xy, rng)
+            self._sample_motion(i, rng)
+        self.q[rows] = zu3.HOME_Q
+        self.prev_x[rows] = zu3.HOME_TCP[0]
+        self.finger[rows] = zu3.FINGER_TRAVEL
+        self.open_cmd[rows] = True
+        self.t[rows], self.steps[rows] = 0.0, 0
+        self.held[rows], self.collided[rows], self.success[rows], self.fallen[rows] = False, False, False, False
+        self.stage[rows] = Stage.APPROACHING
+
+    def _place(self, i: int, xy: np.ndarray, rng: np.random.Generator) -> None:
+        self.value[i] = 0.0
+        if self.task == "pick_place":
+            side = 1.0 if xy[1] >= 0 else -1.0
+            self.goal[i] = [rng.uniform(0.22, 0.28), -side * rng.uniform(0.22, 0.30), 0.0]
+            self.is_cube[i] = rng.integers(2) == 0
+            self.yaw[i] = rng.uniform(-math.pi / 4, math.pi / 4)
+            self.half_height[i] = CUBE_HALF if self.is_cube[i] else BICYL_HALF_HEIGHT
+            self.target[i] = [xy[0], xy[1], self.half_height[i]]
+            self.goal[i, 2] = self.half_height[i]
+        elif self.task == "drawer_open":
+            self.target[i] = [xy[0], xy[1], DrawerOpen.HANDLE_Z]
+            self.goal[i] = self.target[i] - [DrawerOpen.OPEN_FOR_SUCCESS + 0.02, 0, 0]
+        elif self.task == "light_switch":
+            self.target[i] = [xy[0], xy[1], LightSwitch.PIVOT_Z]  # the pivot
+            self.value[i] = -LightSwitch.STABLE
+            self.goal[i] = self._knob(self.target[i][None], np.array([LightSwitch.STABLE]))[0]
+        elif self.task == "button_press":
+            self.target[i] = [xy[0], xy[1], ButtonPress.TOP_Z]
+            self.goal[i] = self.target[i] + [0, 0, FINGERTIP_BELOW_TCP - ButtonPress.TRAVEL - 0.002]
+        else:  # cube_push
+            self.target[i] = [xy[0], xy[1], CubePush.HALF]
+            self.goal[i] = self._behind(np.array([[xy[0] - CubePush.PUSH, xy[1], CubePush.HALF]]))[0]
+
+    def _sample_motion(self, i: int, rng: np.random.Generator) -> None:
+        axes = _AXES[self.motion]
+        for k, name in enumerate("xyz"):
+            fixed, lo, hi = RAIL[name]
+            if name in axes:
+                self.low[i, k], self.high[i, k], self.start[i, k] = lo, hi, rng.uniform(lo, hi)
+            else:
+                self.low[i, k] = self.high[i, k] = self.start[i, k] = fixed
+        direction = rng.normal(size=len(axes))
+        direction /= np.linalg.norm(direction)
+        speed = rng.uniform(*SPEED_RANGE)
+        self.vel[i] = 0.0
+        for name, d in zip(axes, direction):
+            self.vel[i, "xyz".index(name)] = speed * d
+
+    # -- geometry of the fixtures -------------------------------------------------------------
+    @staticmethod
+    def _knob(pivot: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+        r = LightSwitch.LEVER_LEN - 0.008
+        return pivot + np.stack([r * np.sin(tilt), np.zeros_like(tilt), r * np.cos(tilt)], axis=-1)
+
+    @staticmethod
+    def _behind(centre: np.ndarray) -> np.ndarray:
+        return centre + np.array([CubePush.HALF + 0.01 + 0.002, 0.0, FINGERTIP_BELOW_TCP + 0.008 - CubePush.HALF])
+
+    def grasp_position(self) -> np.ndarray:
+        if self.task == "drawer_open":
+            return self.target - np.stack([self.value, 0 * self.value, 0 * self.value], axis=-1)
+        if self.task == "light_switch":
+            return self._knob(self.target, self.value)
+        if self.task == "button_press":
+            return self.target + np.array([0, 0, FINGERTIP_BELOW_TCP])
+        if self.task == "cube_push":
+            return self._behind(self.target)
+        return self.target
+
+    def grasp_yaw(self) -> np.ndarray:
+        if self.task != "pick_place":
+            return np.zeros(self.n)
+        yaw = self.yaw + np.where(self.is_cube, 0.0, math.pi / 2)
+        return (yaw + math.pi / 2) % math.pi - math.pi / 2
+
+    # -- one control step ---------------------------------------------------------------------
+    def step(self, rows: np.ndarray, tcp_goal: np.ndarray, gripper_open: np.ndarray) -> None:
+        """Advance the cells in ``rows`` (a boolean mask) by one control period."""
+        idx = np.flatnonzero(rows)
+        if len(idx) == 0:
+            return
+        q, ok = ik_nearest_batch(tcp_to_flange(tcp_goal[idx]), self.q[idx])
+        ok &= joint_step_ok(q, self.q[idx])  # the twin's rule: never swing to another IK branch
+        self.q[idx] = np.where(ok[:, None], np.clip(q, zu3.LOWER, zu3.UPPER), self.q[idx])
+        self.open_cmd[idx] = gripper_open[idx]
+        target_finger = np.where(gripper_open[idx], zu3.FINGER_TRAVEL, 0.0)
+        self.finger[idx] += np.clip(target_finger - self.finger[idx], -_FINGER_SPEED, _FINGER_SPEED)
+        self.t[idx] += _DT
+        self.steps[idx] += 1
+        frames = fk_frames(self.q[idx])
+        tcp = frames[:, 5].copy()
+        tcp[:, :3, 3] += tcp[:, :3, 2] * zu3.TCP_OFFSET
+        self._update_task(idx, tcp)
+        self.prev_x[idx] = tcp[:, 0, 3]
+        if self.obstacle is not None:
+            self.collided[idx] |= self._collides(idx, frames)
+
+    def _update_task(self, idx: np.ndarray, tcp: np.ndarray) -> None:
+        p = tcp[:, :3, 3]
+        grasp = self.grasp_position()[idx]
+        d_gt = np.linalg.norm(p - grasp, axis=1)
+        closing = ~self.open_cmd[idx]
+        if self.grasp_task:
+            width = {"pick_place": np.where(self.is_cube[idx], CUBE_HALF, 0.010), "drawer_open": 0.0075,
+                     "light_switch": 0.006}[self.task]
+            grabbed = closing & (self.finger[idx] <= width + 1e-3) & ((d_gt < _GRASP_TOLERANCE) | self.held[idx])
+            newly = grabbed & ~self.held[idx]
+            self.offset[idx[newly]] = self.target[idx[newly]] - p[newly]
+            self.held[idx] = grabbed
+        if self.task == "pick_place":
+            h = idx[self.held[idx]]
+            self.target[h] = tcp[self.held[idx], :3, 3] + self.offset[h]
+            dropped = idx[~self.held[idx]]
+            # A part let go of more than 1.5 cm above the table falls over, as the bicylinder does in the
+            # twin: it can no longer be placed.
+            self.fallen[dropped] |= self.target[dropped, 2] > self.half_height[dropped] + 0.015
+            self.target[dropped, 2] = self.half_height[dropped]
+            xy = np.linalg.norm(self.target[idx, :2] - self.goal[idx, :2], axis=1)
+            self.success[idx] = (xy < 0.03) & (self.target[idx, 2] < self.half_height[idx] + 0.01) & ~self.fallen[idx]
+            manipulated = self.held[idx]
+        elif self.task == "drawer_open":
+            pulled = np.clip(self.target[idx, 0] - p[:, 0], 0.0, DrawerOpen.TRAVEL)
+            self.value[idx] = np.where(self.held[idx], np.maximum(self.value[idx], pulled), self.value[idx])
+            self.success[idx] = self.value[idx] >= DrawerOpen.OPEN_FOR_SUCCESS
+            manipulated = self.held[idx]
+        elif self.task == "light_switch":
+            rel = p - self.target[idx]
+            tilt = np.clip(np.arctan2(rel[:, 0], rel[:, 2]), -0.7, 0.7)
+            rest = np.where(self.value[idx] >= 0, LightSwitch.STABLE, -LightSwitch.STABLE)
+            self.value[idx] = np.where(self.held[idx], tilt, rest)
+            self.success[idx] = self.value[idx] > math.radians(15)
+            manipulated = self.held[idx]
+        elif self.task == "button_press":
+            over = np.linalg.norm(p[:, :2] - self.target[idx, :2], axis=1) < 0.02
+            depth = np.clip(self.target[idx, 2] + FINGERTIP_BELOW_TCP - p[:, 2], 0.0, ButtonPress.TRAVEL)
+            self.value[idx] = np.where(over, depth, 0.0)
+            manipulated = over & (p[:, 2] - FINGERTIP_BELOW_TCP <= self.target[idx, 2] + 1e-3)
+            self.success[idx] = self.value[idx] >= ButtonPress.PRESS_FOR_SUCCESS
+        else:  # cube_push: the closed fingers (2 cm thick along x) push the cube's far face
+            c = self.target[idx]
+            band = (np.abs(p[:, 1] - c[:, 1]) < CubePush.HALF + 0.011) & (p[:, 2] - FINGERTIP_BELOW_TCP < 2 * CubePush.HALF)
+            face = p[:, 0] - 0.01 - CubePush.HALF
+            # Behind the cube before this step (a 3.7 cm step can sweep past its centre in one go).
+            touching = band & (self.prev_x[idx] > c[:, 0]) & (face <= c[:, 0] + 1e-3)
+            self.target[idx, 0] = np.where(touching, np.minimum(c[:, 0], face), c[:, 0])
+            goal_centre = self.goal[idx] - self._behind(np.zeros((1, 3)))[0]
+            self.success[idx] = np.linalg.norm(self.target[idx, :2] - goal_centre[:, :2], axis=1) < 0.02
+            manipulated = touching
+        d_gt = np.linalg.norm(p - self.grasp_position()[idx], axis=1)
+        self.stage[idx] = next_stage(self.stage[idx], d_gt < 0.003, manipulated, d_gt, self.grasp_task)
+
+    def _obstacle_poses(self, idx: np.ndarray) -> np.ndarray:
+        pose = np.tile(np.eye(4), (len(idx), 1, 1))
+        pose[:, :3, 3] = rail_position(self.start[idx], self.vel[idx], self.low[idx], self.high[idx],
+                                       self.t[idx, None])
+        return pose
+
+    @staticmethod
+    def _link_frames(frames: np.ndarray, finger: np.ndarray) -> dict[str, np.ndarray]:
+        """World frames of the distal links, the fingers opened by ``finger`` each."""
+        gripper = frames[:, 5]
+        out = {f"link_{k + 1}": frames[:, k] for k in range(6)}
+        out["gripper_base"] = gripper
+        for name, sign in (("finger_left", 1.0), ("finger_right", -1.0)):
+            f = gripper.copy()
+            f[:, :3, 3] += gripper[:, :3, :3] @ np.array([0, 0, FINGER_BASE_Z]) + \
+                gripper[:, :3, 0] * (sign * finger)[:, None]
+            out[name] = f
+        return out
+
+    def _collides(self, idx: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """Any robot link box intersecting the obstacle box, all cells and boxes in one test."""
+        links = self._link_frames(frames, self.finger[idx])
+        poses = np.concatenate([links[name] @ local for name, local, _ in self._box_parts], axis=0)
+        halves = np.repeat(self._box_halves, len(idx), axis=0)
+        k = len(self._box_parts)
+        obstacle = np.tile(self._obstacle_poses(idx), (k, 1, 1))
+        hit = distance.box_box_overlap(poses, halves, obstacle, np.tile(self.half, (len(poses), 1)))
+        return hit.reshape(k, len(idx)).any(axis=0)
+
+    # -- what the env sees ------------------------------------------------------------------
+    def observe(self, rows: np.ndarray | None = None) -> BatchState:
+        """The state of every cell, recomputed only for ``rows`` (a boolean mask; all when None): the
+        geometry loop often steps a few cells of many."""
+        idx = np.arange(self.n) if rows is None or self._cache is None else np.flatnonzero(rows)
+        if self._cache is None:
+            n = self.n
+            self._cache = BatchState(
+                tcp_pose=np.zeros((n, 4, 4)), grasp_pose=np.zeros((n, 4, 4)), goal_position=np.zeros((n, 3)),
+                obstacle_pose=np.zeros((n, 4, 4)) if self.obstacle is not None else None, d_ro=np.zeros(n),
+                d_gt=np.zeros(n), d_gp=np.zeros(n), stage=np.zeros(n, int), success=np.zeros(n, bool),
+                collided=np.zeros(n, bool), step=np.zeros(n, int), q=np.zeros((n, 6)))
+        c = self._cache
+        if len(idx):
+            frames = fk_frames(self.q[idx])
+            tcp = frames[:, 5].copy()
+            tcp[:, :3, 3] += tcp[:, :3, 2] * zu3.TCP_OFFSET
+            grasp = _down_poses(self.grasp_position()[idx], self.grasp_yaw()[idx])
+            if self.obstacle is not None:
+                links = self._link_frames(frames, self.finger[idx])
+                pts = np.stack([links[l][:, :3, :3] @ np.asarray(p) + links[l][:, :3, 3] for l, p in self.key_points],
+                               axis=1)
+                obstacle = self._obstacle_poses(idx)
+                opts = obstacle[:, None, :3, 3] + self._grid[None]
+                diff = pts[:, :, None] - opts[:, None]
+                d_ro = np.sqrt(np.einsum("nijk,nijk->nij", diff, diff).min(axis=(1, 2)))
+                if self.noise > 0:
+                    d_ro = np.maximum(0.0, d_ro + self.rng.normal(0.0, self.noise, len(idx)))
+                c.obstacle_pose[idx] = obstacle
+            else:
+                d_ro = np.full(len(idx), np.inf)
+            p = tcp[:, :3, 3]
+            c.tcp_pose[idx], c.grasp_pose[idx], c.goal_position[idx] = tcp, grasp, self.goal[idx]
+            c.d_ro[idx], c.d_gt[idx] = d_ro, np.linalg.norm(p - grasp[:, :3, 3], axis=1)
+            c.d_gp[idx] = np.linalg.norm(p - self.goal[idx], axis=1)
+            c.stage[idx], c.success[idx], c.collided[idx] = self.stage[idx], self.success[idx], self.collided[idx]
+            c.step[idx], c.q[idx] = self.steps[idx], self.q[idx]
+        return BatchState(**{k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in vars(c).items()})

@@ -1,0 +1,33 @@
+"""The shipped policies: one adaptive-PPO policy per task in ``learn/policies/``, with a manifest that
+says how each was trained (the exact command), how long it took, and its 200-episode evaluation."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from learn.policy import PolicyError, file_sha256
+
+__all__ = ["POLICY_DIR", "MANIFEST", "shipped_policy", "read_manifest"]
+
+POLICY_DIR = Path(__file__).resolve().parent / "policies"
+MANIFEST = POLICY_DIR / "manifest.json"
+
+
+def read_manifest() -> dict:
+    if not MANIFEST.is_file():
+        return {"policies": {}}
+    return json.loads(MANIFEST.read_text())
+
+
+def shipped_policy(task: str) -> Path:
+    """The shipped policy file of a task, checked against the manifest's checksum."""
+    entry = read_manifest()["policies"].get(task)
+    if entry is None:
+        raise PolicyError(f"no shipped policy for task {task!r}; train one with `twincell train --task {task} "
+                          f"-o runs/{task}` and pass --policy runs/{task}/policy.policy")
+    path = POLICY_DIR / entry["file"]
+    if not path.is_file() or file_sha256(path) != entry["sha256"]:
+        raise PolicyError(f"shipped policy {path} is missing or does not match the manifest's sha256; "
+                          f"re-create it with: {entry['command']}")
+    return path

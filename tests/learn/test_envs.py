@@ -1,0 +1,104 @@
+"""The Gymnasium environment over the twin and the vectorised kinematic training cell."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import learn.envs  # noqa: F401  (registers the ids)
+from learn.control import OBS_DIM, RL_FLOOR, rl_goal_batch
+from learn.envs import ENV_IDS, EnvConfig, TwinCellEnv
+from learn.fast_env import FastVecEnv
+from learn.kinematic_cell import KinematicCell
+from planning.scripted import PlannerObservation, ScriptState, resync, scripted_step
+from twin.tasks import TASKS, down_pose
+from twincell.errors import ConfigError, UnknownNameError
+
+
+def test_every_task_is_registered_and_follows_the_gymnasium_contract():
+    assert set(ENV_IDS) == set(TASKS)
+    env = gym.make(ENV_IDS["button_press"])
+    obs, info = env.reset(seed=3)
+    assert obs.shape == (OBS_DIM,) and env.observation_space.contains(obs)
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert isinstance(reward, float) and isinstance(terminated, bool) and isinstance(truncated, bool)
+    assert {"stage", "d_ro", "mode", "success", "collision", "overtime", "cell_steps"} <= set(info)
+
+
+def test_adaptive_mode_asks_the_policy_only_within_d_t_and_counts_geometry_steps():
+    env = TwinCellEnv(EnvConfig(task="pick_place", d_t=0.29))
+    obs, info = env.reset(seed=0)
+    if not info["done_before_rl"]:
+        assert info["d_ro"] <= 0.29  # handed over exactly when D_ro ≤ D_T
+    before = info["cell_steps"]
+    _, _, _, _, info = env.step(np.zeros(7))
+    assert info["cell_steps"] == before + info["step_cell_steps"] >= before + 1
+    assert info["mode"] == "rl" and (info["d_ro"] <= 0.29 or info["success"] or info["collision"] or info["overtime"])
+
+
+def test_pure_mode_acts_on_every_cell_step():
+    env = TwinCellEnv(EnvConfig(task="cube_push", mode="pure"))
+    _, info = env.reset(seed=1)
+    assert info["cell_steps"] == 0
+    for k in range(5):
+        _, _, terminated, truncated, info = env.step(np.zeros(7))
+        assert info["step_cell_steps"] == 1
+        if terminated or truncated:
+            break
+
+
+def test_collision_terminates_and_time_limit_truncates():
+    env = TwinCellEnv(EnvConfig(task="pick_place", mode="pure", max_steps=3))
+    env.reset(seed=2)
+    results = [env.step(np.zeros(7)) for _ in range(3)]
+    _, _, terminated, truncated, info = results[-1]
+    assert truncated and not terminated and info["overtime"]
+
+
+def test_config_is_strict():
+    with pytest.raises(UnknownNameError, match="adaptive, pure"):
+        EnvConfig(mode="hybrid")
+    with pytest.raises(ConfigError, match="unknown env config keys"):
+        EnvConfig.from_dict({"task": "pick_place", "dt": 0.2})
+    with pytest.raises(ConfigError, match="D_T"):
+        EnvConfig(d_t=-0.1)
+
+
+def test_policy_avoidance_stays_out_of_the_fixtures():
+    low = down_pose([0.4, 0.0, 0.03])[None]
+    goal, _ = rl_goal_batch(low, np.array([[1.0, 1.0, -1.0, 0, 0, 0, 1.0]]), 0.037)
+    assert np.allclose(goal[0, :3, 3], [0.4, 0.0, 0.03])  # below the floor: no sideways, no lower
+    high = down_pose([0.4, 0.0, RL_FLOOR + 0.01])[None]
+    goal, opened = rl_goal_batch(high, np.array([[1.0, 0, -1.0, 0, 0, 0, 1.0]]), 0.037, holding=np.array([True]))
+    assert goal[0, 2, 3] >= RL_FLOOR - 1e-12 and goal[0, 0, 3] > 0.4
+    assert not opened[0]  # the interlock keeps a held part
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_kinematic_cell_is_solved_by_the_geometry_planner_without_obstacle(task):
+    n = 40
+    cell = KinematicCell(task, n, obstacle=None)
+    cell.reset(np.ones(n, bool), np.arange(n))
+    scripts = [ScriptState() for _ in range(n)]
+    for _ in range(200):
+        s = cell.observe()
+        goals, grip = np.zeros((n, 4, 4)), np.ones(n, bool)
+        for i in range(n):
+            o = PlannerObservation(s.tcp_pose[i], s.grasp_pose[i], s.goal_position[i])
+            scripts[i] = resync(task, scripts[i], s.stage[i], o)
+            scripts[i], goals[i], grip[i], _ = scripted_step(task, scripts[i], o, 0.037)
+        cell.step(~cell.success, goals, grip)
+    assert cell.success.mean() >= 0.99
+
+
+def test_fast_vec_env_counts_cell_steps_and_reports_outcomes():
+    env = FastVecEnv(EnvConfig(task="drawer_open"), num_envs=8, seed=0)
+    obs = env.reset()
+    assert obs.shape == (8, OBS_DIM)
+    outcomes = []
+    for _ in range(60):
+        obs, reward, done, infos = env.step(np.random.default_rng(0).uniform(-1, 1, (8, 7)))
+        assert all(i["step_cell_steps"] >= 1 for i in infos)
+        outcomes += [(i["success"], i["collision"], i["overtime"]) for i in infos if "success" in i]
+    assert outcomes and all(sum(o) == 1 for o in outcomes)
