@@ -17,17 +17,21 @@ from twin.cell import CellState
 from twin.tasks import down_pose
 
 __all__ = ["OBS_DIM", "ACT_DIM", "WORKSPACE_LOW", "WORKSPACE_HIGH", "observation", "observation_batch", "rl_goal",
-           "rl_goal_batch", "GeometryController", "joint_command", "joint_step_ok", "MAX_JOINT_STEP"]
+           "rl_goal_batch", "GeometryController", "joint_command", "limit_joint_step", "MAX_JOINT_STEP"]
 
 OBS_DIM = 24  # Eq. 5: P_g (6), P_t (6), P_o (6), P_p (3), D_ro, D_gt, D_gp
 ACT_DIM = 7   # Eq. 6: Δx, Δy, Δz, ΔRx, ΔRy, ΔRz, gripper
-# A safety envelope for the TCP: above the table, inside the cell.
+# A safety envelope for the policy's TCP goals: above the table, inside the cell, and out of the
+# cylinder around the base axis, where small TCP moves need large shoulder turns (the shoulder singularity).
 WORKSPACE_LOW = np.array([0.10, -0.50, 0.012])
 WORKSPACE_HIGH = np.array([0.65, 0.50, 0.55])
-# The policy avoids; the geometry planner manipulates. Below this height the policy may only raise the
-# TCP straight up (no lower, no sideways), so that avoidance never drags the gripper through the
-# fixtures and the objects on the table.
+MIN_RADIUS = 0.25
+# The policy avoids; the geometry planner manipulates. Below this height the policy may not lower the
+# TCP, and within NEAR_TARGET of the target it may only raise it straight up, so that avoidance never
+# drags the gripper through the fixtures and the objects on the table.
 RL_FLOOR = 0.10
+NEAR_TARGET = 0.06
+
 _CENTRE = np.array([0.35, 0.0, 0.15])
 _SCALE = 0.3  # metres to about unit range
 _DOWN = down_pose(np.zeros(3))[:3, :3]
@@ -64,8 +68,8 @@ def observation(state: CellState) -> np.ndarray:
                              np.array([state.d_ro]), np.array([state.d_gt]), np.array([state.d_gp]))[0]
 
 
-def rl_goal_batch(tcp_pose: np.ndarray, action: np.ndarray, d_s: float,
-                  holding: np.ndarray | bool = False) -> tuple[np.ndarray, np.ndarray]:
+def rl_goal_batch(tcp_pose: np.ndarray, action: np.ndarray, d_s: float, holding: np.ndarray | bool = False,
+                  d_gt: np.ndarray | float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 6-8 for N cells: actions in [-1, 1]^7 scaled to ±D_S metres and ±D_S radians about the TCP,
     applied to the measured TCP poses and kept in the workspace envelope; the last entry opens (> 0).
     An interlock keeps the gripper closed while it ``holding`` a grabbed target (stage Executing of a
@@ -73,7 +77,10 @@ def rl_goal_batch(tcp_pose: np.ndarray, action: np.ndarray, d_s: float,
     a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
     goal = apply_delta(tcp_pose, a[..., :3] * d_s, a[..., 3:6] * d_s)
     goal[..., :3, 3] = np.clip(goal[..., :3, 3], WORKSPACE_LOW, WORKSPACE_HIGH)
-    low = tcp_pose[..., 2, 3] < RL_FLOOR - 0.01  # a centimetre of slack for the twin's tracking error
+    radius = np.linalg.norm(goal[..., :2, 3], axis=-1, keepdims=True)
+    goal[..., :2, 3] *= np.maximum(1.0, MIN_RADIUS / np.maximum(radius, 1e-9))
+    # A centimetre of slack for the twin's tracking error.
+    low = (tcp_pose[..., 2, 3] < RL_FLOOR - 0.01) & (np.asarray(d_gt) < NEAR_TARGET)
     goal[..., 2, 3] = np.maximum(goal[..., 2, 3], np.minimum(tcp_pose[..., 2, 3], RL_FLOOR))
     goal[low, :2, 3] = tcp_pose[low, :2, 3]
     goal[low, :3, :3] = tcp_pose[low, :3, :3]
@@ -83,7 +90,8 @@ def rl_goal_batch(tcp_pose: np.ndarray, action: np.ndarray, d_s: float,
 def rl_goal(state: CellState, action: np.ndarray, d_s: float, grasp_task: bool) -> tuple[np.ndarray, bool]:
     """``rl_goal_batch`` for one cell state."""
     holding = np.array([grasp_task and state.stage == 3])
-    goal, gripper_open = rl_goal_batch(state.tcp_pose[None], np.asarray(action)[None], d_s, holding)
+    goal, gripper_open = rl_goal_batch(state.tcp_pose[None], np.asarray(action)[None], d_s, holding,
+                                       np.array([state.d_gt]))
     return goal[0], bool(gripper_open[0])
 
 
@@ -108,20 +116,20 @@ class GeometryController:
         return goal, gripper_open, phase
 
 
-# The most a joint may move in one 50 ms control step: twice its rated speed. A nearer IK solution
-# that still needs more is another branch (a wrist or elbow flip), which the arm must not swing to.
-MAX_JOINT_STEP = 2.0 * zu3.VELOCITY / 20.0
+# The most a joint may move in one 50 ms control step: its rated speed. Where the nearest IK solution
+# needs more (another branch: a wrist or elbow flip), the arm gets there over several steps instead of
+# swinging in one, as a speed-limited controller would.
+MAX_JOINT_STEP = zu3.VELOCITY / 20.0
 
 
-def joint_step_ok(q_new: np.ndarray, q_current: np.ndarray) -> np.ndarray:
-    """True where the move from q_current to q_new stays within ``MAX_JOINT_STEP`` on every joint."""
-    return np.all(np.abs(np.asarray(q_new) - np.asarray(q_current)) <= MAX_JOINT_STEP, axis=-1)
+def limit_joint_step(q_new: np.ndarray, q_current: np.ndarray) -> np.ndarray:
+    """q_new, or as far toward it from q_current as ``MAX_JOINT_STEP`` allows on each joint."""
+    q_current = np.asarray(q_current)
+    return q_current + np.clip(np.asarray(q_new) - q_current, -MAX_JOINT_STEP, MAX_JOINT_STEP)
 
 
 def joint_command(tcp_goal: np.ndarray, q_current: np.ndarray) -> np.ndarray | None:
-    """Joint targets for a TCP goal, nearest the current joints; None when the goal is unreachable or
-    only reachable by swinging to another IK branch."""
+    """Joint targets for a TCP goal, nearest the current joints and speed-limited; None when the goal
+    is unreachable."""
     result = ik_tcp_nearest(tcp_goal, q_current)
-    if not result.reachable or not joint_step_ok(result.q, q_current):
-        return None
-    return result.q
+    return limit_joint_step(result.q, q_current) if result.reachable else None

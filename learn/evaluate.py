@@ -72,10 +72,8 @@ def evaluate(policy_path: str | Path, config: EnvConfig, episodes: int = 200, se
     return {"task": config.task, **summary}
 
 
-NOISE = 0.0
-
-
-def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int = 200, seed: int = 0) -> dict:
+def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int = 200, seed: int = 0,
+                       stochastic: bool = True) -> dict:
     """The same episodes (same cell seeds) in the kinematic training cell, all at once: how far the
     twin's result is from what the policy was trained to do."""
     import numpy as np
@@ -94,15 +92,16 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
     controllers = [GeometryController(config.task, config.d_s) for _ in range(episodes)]
     done = np.zeros(episodes, bool)
     outcomes: list[EpisodeOutcome | None] = [None] * episodes
+    rng = np.random.default_rng(seed)
+    std = np.asarray(policy.meta.get("action_std", np.zeros(7))) if stochastic else np.zeros(7)
     s = cell.observe()
     while not done.all():
         obs = observation_batch(s.tcp_pose, s.grasp_pose, s.obstacle_pose, s.goal_position, s.d_ro, s.d_gt, s.d_gp)
         with torch.no_grad():
             action = policy.actor(torch.from_numpy(obs)).numpy()
-        if NOISE:
-            action = action + NOISE * np.random.default_rng(int(s.step.sum())).normal(size=action.shape)
+        action = action + std * rng.normal(size=action.shape)
         action = np.clip(action, -1, 1)
-        goal, grip = rl_goal_batch(s.tcp_pose, action, config.d_s, cell.grasp_task & (s.stage == 3))
+        goal, grip = rl_goal_batch(s.tcp_pose, action, config.d_s, cell.grasp_task & (s.stage == 3), s.d_gt)
         geometry = (s.d_ro > config.d_t) if config.mode == "adaptive" else np.zeros(episodes, bool)
         for i in np.flatnonzero(geometry & ~done):
             goal[i], grip[i], _ = controllers[i].command_from(s.tcp_pose[i], s.grasp_pose[i], s.goal_position[i],

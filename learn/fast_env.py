@@ -107,7 +107,7 @@ class FastVecEnv(VecEnv):
         steps_before = self.cell_steps.copy()
         everyone = np.ones(self.num_envs, bool)
         goal, grip = rl_goal_batch(before.tcp_pose, self._actions, self.config.d_s,
-                                   self.cell.grasp_task & (before.stage == 3))
+                                   self.cell.grasp_task & (before.stage == 3), before.d_gt)
         state = self._advance(everyone, goal, grip, before, reward)
         state = self._geometry(everyone, state, reward)
         self.returns += reward

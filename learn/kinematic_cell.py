@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from learn.control import joint_step_ok
 from planning import zu3
 from planning.kinematics import fk_frames, ik_nearest_batch, tcp_to_flange
 from twin import distance
@@ -193,7 +192,7 @@ class KinematicCell:
         if len(idx) == 0:
             return
         q, ok = ik_nearest_batch(tcp_to_flange(tcp_goal[idx]), self.q[idx])
-        ok &= joint_step_ok(q, self.q[idx])  # the twin's rule: never swing to another IK branch
+        # Joint moves are not speed-limited here (the twin limits them; fine-tuning in the twin adapts).
         self.q[idx] = np.where(ok[:, None], np.clip(q, zu3.LOWER, zu3.UPPER), self.q[idx])
         self.open_cmd[idx] = gripper_open[idx]
         target_finger = np.where(gripper_open[idx], zu3.FINGER_TRAVEL, 0.0)

@@ -11,7 +11,7 @@ import hashlib
 import io
 import json
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +21,7 @@ from torch import nn
 from learn.control import ACT_DIM, OBS_DIM
 from twincell.errors import TwincellError
 
-__all__ = ["POLICY_FORMAT", "PolicyError", "Actor", "save_actor", "load_policy", "file_sha256"]
+__all__ = ["POLICY_FORMAT", "PolicyError", "Actor", "save_actor", "load_policy", "warm_start", "file_sha256"]
 
 POLICY_FORMAT = 1
 
@@ -63,8 +63,11 @@ def save_actor(sb3_policy, path: str | Path, meta: dict) -> Path:
         actor.mean.weight.copy_(sb3_policy.action_net.weight), actor.mean.bias.copy_(sb3_policy.action_net.bias)
     header = {"format": POLICY_FORMAT, "obs_dim": OBS_DIM, "act_dim": ACT_DIM, "hidden": hidden,
               "activation": "tanh", "action_std": [float(v) for v in sb3_policy.log_std.exp().detach()], **meta}
+    # The critic and the action noise travel too, so that training can resume from a policy file.
+    critic = {f"extractor.{k}": v for k, v in sb3_policy.mlp_extractor.value_net.state_dict().items()}
+    critic.update({f"head.{k}": v for k, v in sb3_policy.value_net.state_dict().items()})
     buffer = io.BytesIO()
-    torch.save(actor.state_dict(), buffer)
+    torch.save({"actor": actor.state_dict(), "critic": critic, "log_std": sb3_policy.log_std.detach().clone()}, buffer)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
@@ -80,6 +83,7 @@ class LoadedPolicy:
     actor: Actor
     path: Path
     sha256: str
+    extra: dict = field(default_factory=dict)  # critic and log_std, for resuming training
 
     def act(self, obs: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """The action for one observation of shape (OBS_DIM,): the policy's mean, or with ``rng`` a sample
@@ -119,8 +123,30 @@ def load_policy(path: str | Path, task: str | None = None) -> LoadedPolicy:
                           f"{task} or omit --policy to use the shipped one")
     actor = Actor(meta["obs_dim"], meta["act_dim"], list(meta["hidden"]), meta.get("activation", "tanh"))
     try:
-        actor.load_state_dict(weights)
-    except RuntimeError as exc:
+        actor.load_state_dict(weights["actor"] if "actor" in weights else weights)
+    except (RuntimeError, TypeError) as exc:
         raise PolicyError(f"{path}: weights do not match the header's network {meta['hidden']}: {exc}") from exc
     actor.eval()
-    return LoadedPolicy(meta=meta, actor=actor, path=path, sha256=file_sha256(path))
+    return LoadedPolicy(meta=meta, actor=actor, path=path, sha256=file_sha256(path),
+                        extra={k: v for k, v in weights.items() if k != "actor"} if "actor" in weights else {})
+
+
+def warm_start(sb3_policy, policy: LoadedPolicy) -> None:
+    """Load a policy file's actor, critic and action noise into an SB3 ActorCriticPolicy of the same shape."""
+    if "critic" not in policy.extra:
+        raise PolicyError(f"{policy.path} carries no critic; it cannot seed training (re-train it with this twincell)")
+    with torch.no_grad():
+        src = [m for m in policy.actor.latent if isinstance(m, nn.Linear)]
+        dst = [m for m in sb3_policy.mlp_extractor.policy_net if isinstance(m, nn.Linear)]
+        if [m.out_features for m in src] != [m.out_features for m in dst]:
+            raise PolicyError(f"{policy.path} has hidden layers {[m.out_features for m in src]}, the new model "
+                              f"{[m.out_features for m in dst]}")
+        for s, d in zip(src, dst):
+            d.weight.copy_(s.weight), d.bias.copy_(s.bias)
+        sb3_policy.action_net.weight.copy_(policy.actor.mean.weight)
+        sb3_policy.action_net.bias.copy_(policy.actor.mean.bias)
+        critic = policy.extra["critic"]
+        sb3_policy.mlp_extractor.value_net.load_state_dict(
+            {k.removeprefix("extractor."): v for k, v in critic.items() if k.startswith("extractor.")})
+        sb3_policy.value_net.load_state_dict({k.removeprefix("head."): v for k, v in critic.items() if k.startswith("head.")})
+        sb3_policy.log_std.copy_(policy.extra["log_std"])

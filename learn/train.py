@@ -35,6 +35,7 @@ class TrainConfig:
     n_envs: int = 64
     checkpoint_every: int = 200_000
     net_arch: tuple[int, ...] = (64, 64)
+    init: str | None = None  # a policy file to start from (PPO): actor, critic and action noise
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -190,6 +191,12 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, command: 
         model = SAC("MlpPolicy", vec, learning_rate=3e-4, buffer_size=300_000, batch_size=256, gamma=0.95,
                     learning_starts=2_000, train_freq=1, gradient_steps=1, seed=config.seed, device="cpu",
                     policy_kwargs=policy_kwargs)
+    if config.init is not None:
+        if config.algo != "ppo":
+            raise ConfigError("--init seeds PPO only")
+        from learn.policy import load_policy, warm_start
+
+        warm_start(model.policy, load_policy(config.init, config.env.task))
     start = time.perf_counter()
     try:
         model.learn(total_timesteps=config.steps, callback=Hook())

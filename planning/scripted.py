@@ -16,8 +16,9 @@ from planning.geometry import cartesian_step, pose_error
 
 __all__ = ["PlannerObservation", "ScriptState", "Phase", "SCRIPTS", "EXECUTE_PHASE", "scripted_step", "resync"]
 
-REACH_TOLERANCE = 0.002  # m: a waypoint counts as reached within 2 mm...
+REACH_TOLERANCE = 0.002  # m: a contact waypoint counts as reached within 2 mm...
 REACH_ROT_TOLERANCE = 0.02  # ...and 0.02 rad
+VIA_TOLERANCE = 0.01  # m: a via point in free space (pre-grasp, lift, carry, retreat) within 1 cm
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,7 @@ class Phase:
     target: Callable[[PlannerObservation, np.ndarray], np.ndarray]  # (obs, anchor) -> TCP pose
     gripper_open: bool
     wait: int = 0  # > 0: hold for this many steps instead of reaching a waypoint
+    tolerance: float = REACH_TOLERANCE
 
 
 def _up(pose: np.ndarray, dz: float) -> np.ndarray:
@@ -57,6 +59,18 @@ def _at(position: np.ndarray, like: np.ndarray) -> np.ndarray:
     out = like.copy()
     out[:3, 3] = position
     return out
+
+
+def _lift(dz: float) -> Callable[[PlannerObservation, np.ndarray], np.ndarray]:
+    """Straight up from wherever the TCP is, to ``dz`` above the anchor: resuming after the policy moved
+    the arm away, the planner does not go back to where the lift began."""
+
+    def target(obs: PlannerObservation, anchor: np.ndarray) -> np.ndarray:
+        p = obs.tcp_pose[:3, 3].copy()
+        p[2] = max(p[2], anchor[2, 3] + dz)
+        return _at(p, anchor)
+
+    return target
 
 
 def _hold(obs: PlannerObservation, anchor: np.ndarray) -> np.ndarray:
@@ -80,24 +94,24 @@ _CLOSE_WAIT, _OPEN_WAIT = 8, 6
 
 SCRIPTS: dict[str, tuple[Phase, ...]] = {
     "pick_place": (
-        Phase("pre-grasp", lambda o, a: _up(a, 0.08), True),
+        Phase("pre-grasp", lambda o, a: _up(a, 0.08), True, tolerance=VIA_TOLERANCE),
         Phase("descend", lambda o, a: o.grasp_pose, True),
         Phase("grasp", _hold, False, wait=_CLOSE_WAIT),
-        Phase("lift", lambda o, a: _up(a, 0.10), False),
-        Phase("carry", lambda o, a: _up(_at(o.goal_position, a), 0.10), False),
+        Phase("lift", _lift(0.10), False, tolerance=VIA_TOLERANCE),
+        Phase("carry", lambda o, a: _up(_at(o.goal_position, a), 0.10), False, tolerance=VIA_TOLERANCE),
         Phase("lower", lambda o, a: _up(_at(o.goal_position, a), 0.004), False),
         Phase("release", _hold, True, wait=_OPEN_WAIT),
-        Phase("retreat", lambda o, a: _up(_at(o.goal_position, a), 0.10), True),
+        Phase("retreat", lambda o, a: _up(_at(o.goal_position, a), 0.10), True, tolerance=VIA_TOLERANCE),
     ),
     "drawer_open": (
-        Phase("pre-grasp", lambda o, a: _up(a, 0.06), True),
+        Phase("pre-grasp", lambda o, a: _up(a, 0.06), True, tolerance=VIA_TOLERANCE),
         Phase("descend", lambda o, a: o.grasp_pose, True),
         Phase("grasp", _hold, False, wait=_CLOSE_WAIT),
         Phase("pull", lambda o, a: _at(o.goal_position, a), False),
         Phase("release", _hold, True, wait=_OPEN_WAIT),
     ),
     "light_switch": (
-        Phase("pre-grasp", lambda o, a: _up(a, 0.06), True),
+        Phase("pre-grasp", lambda o, a: _up(a, 0.06), True, tolerance=VIA_TOLERANCE),
         Phase("descend", lambda o, a: o.grasp_pose, True),
         Phase("grasp", _hold, False, wait=_CLOSE_WAIT),
         Phase("flip-1", _arc(0.33), False),
@@ -106,13 +120,13 @@ SCRIPTS: dict[str, tuple[Phase, ...]] = {
         Phase("release", _hold, True, wait=_OPEN_WAIT),
     ),
     "button_press": (
-        Phase("pre-touch", lambda o, a: _up(a, 0.06), False),
+        Phase("pre-touch", lambda o, a: _up(a, 0.06), False, tolerance=VIA_TOLERANCE),
         Phase("touch", lambda o, a: o.grasp_pose, False),
         Phase("press", lambda o, a: _at(o.goal_position, a), False),
         Phase("hold", _hold, False, wait=_OPEN_WAIT),
     ),
     "cube_push": (
-        Phase("pre-touch", lambda o, a: _up(a, 0.08), False),
+        Phase("pre-touch", lambda o, a: _up(a, 0.08), False, tolerance=VIA_TOLERANCE),
         Phase("touch", lambda o, a: a, False),
         Phase("push", lambda o, a: _at(o.goal_position, a), False),
         Phase("hold", _hold, False, wait=_OPEN_WAIT),
@@ -158,7 +172,7 @@ def scripted_step(task: str, state: ScriptState, obs: PlannerObservation, step_s
         else:
             goal = phase.target(obs, state.anchor)
             dp, dr = pose_error(obs.tcp_pose, goal)
-            if dp > REACH_TOLERANCE or dr > REACH_ROT_TOLERANCE:
+            if dp > phase.tolerance or dr > REACH_ROT_TOLERANCE:
                 return state, cartesian_step(obs.tcp_pose, goal, step_size), phase.gripper_open, phase.name
         state = replace(state, phase=state.phase + 1, waited=0)
     return state, obs.tcp_pose, phases[-1].gripper_open, "done"

@@ -91,7 +91,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from learn.train import TrainConfig, train
 
     config = TrainConfig(env=_env_config(args, args.task), algo=args.algo, steps=args.steps, seed=args.seed,
-                         backend=args.backend, n_envs=args.n_envs if args.n_envs else (64 if args.backend == "kinematic" else 2))
+                         backend=args.backend, n_envs=args.n_envs if args.n_envs else (64 if args.backend == "kinematic" else 2),
+                         init=args.init)
     summary = train(config, args.output, progress=not args.json, command="twincell " + " ".join(sys.argv[1:]))
     if args.json:
         print(json.dumps(summary))
@@ -155,6 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=("kinematic", "twin"), default="kinematic",
                    help="kinematic: the vectorised state-based cell (fast); twin: the SAPIEN cell, one process per env")
     p.add_argument("--n-envs", type=int, default=0, help="parallel environments (default 64 kinematic, 2 twin)")
+    p.add_argument("--init", help="policy file to start from (e.g. a kinematic pre-training, fine-tuned in the twin)")
     p.add_argument("-o", "--output", required=True, help="run folder")
     p.add_argument("--json", action="store_true")
     _add_planner_options(p)

@@ -67,8 +67,11 @@ def test_config_is_strict():
 
 def test_policy_avoidance_stays_out_of_the_fixtures():
     low = down_pose([0.4, 0.0, 0.03])[None]
-    goal, _ = rl_goal_batch(low, np.array([[1.0, 1.0, -1.0, 0, 0, 0, 1.0]]), 0.037)
-    assert np.allclose(goal[0, :3, 3], [0.4, 0.0, 0.03])  # below the floor: no sideways, no lower
+    action = np.array([[1.0, 1.0, -1.0, 0, 0, 0, 1.0]])
+    goal, _ = rl_goal_batch(low, action, 0.037, d_gt=np.array([0.01]))
+    assert np.allclose(goal[0, :3, 3], [0.4, 0.0, 0.03])  # low and at the target: no sideways, no lower
+    goal, _ = rl_goal_batch(low, action, 0.037, d_gt=np.array([0.2]))
+    assert goal[0, 2, 3] == pytest.approx(0.03) and goal[0, 0, 3] > 0.4  # low, away from the target: sideways
     high = down_pose([0.4, 0.0, RL_FLOOR + 0.01])[None]
     goal, opened = rl_goal_batch(high, np.array([[1.0, 0, -1.0, 0, 0, 0, 1.0]]), 0.037, holding=np.array([True]))
     assert goal[0, 2, 3] >= RL_FLOOR - 1e-12 and goal[0, 0, 3] > 0.4
