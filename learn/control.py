@@ -17,14 +17,15 @@ from twin.cell import CellState
 from twin.tasks import down_pose
 
 __all__ = ["OBS_DIM", "ACT_DIM", "WORKSPACE_LOW", "WORKSPACE_HIGH", "observation", "observation_batch", "rl_goal",
-           "rl_goal_batch", "GeometryController", "joint_command", "limit_joint_step", "MAX_JOINT_STEP"]
+           "rl_goal_batch", "GeometryController", "JointMotion", "limit_joint_step", "MAX_JOINT_STEP"]
 
 OBS_DIM = 24  # Eq. 5: P_g (6), P_t (6), P_o (6), P_p (3), D_ro, D_gt, D_gp
 ACT_DIM = 7   # Eq. 6: Δx, Δy, Δz, ΔRx, ΔRy, ΔRz, gripper
-# A safety envelope for the policy's TCP goals: above the table, inside the cell, and out of the
-# cylinder around the base axis, where small TCP moves need large shoulder turns (the shoulder singularity).
+# A safety envelope for the policy's TCP goals: above the table, inside the cell, out of the cylinder
+# around the base axis, where small TCP moves need large shoulder turns (the shoulder singularity), and
+# no higher than 36 cm, above which the arm near the base stretches toward its elbow singularity.
 WORKSPACE_LOW = np.array([0.10, -0.50, 0.012])
-WORKSPACE_HIGH = np.array([0.65, 0.50, 0.55])
+WORKSPACE_HIGH = np.array([0.65, 0.50, 0.36])
 MIN_RADIUS = 0.25
 # The policy avoids; the geometry planner manipulates. Below this height the policy may not lower the
 # TCP, and within NEAR_TARGET of the target it may only raise it straight up, so that avoidance never
@@ -128,8 +129,31 @@ def limit_joint_step(q_new: np.ndarray, q_current: np.ndarray) -> np.ndarray:
     return q_current + np.clip(np.asarray(q_new) - q_current, -MAX_JOINT_STEP, MAX_JOINT_STEP)
 
 
-def joint_command(tcp_goal: np.ndarray, q_current: np.ndarray) -> np.ndarray | None:
-    """Joint targets for a TCP goal, nearest the current joints and speed-limited; None when the goal
-    is unreachable."""
-    result = ik_tcp_nearest(tcp_goal, q_current)
-    return limit_joint_step(result.q, q_current) if result.reachable else None
+@dataclass
+class JointMotion:
+    """Joint targets for TCP goals, one control step at a time, speed-limited. A move that needs more
+    than one step's travel (the nearest solution lies on another IK branch) is carried through in joint
+    space before new goals are taken: half a branch change, re-solved from the half-way joints, would
+    pick the old branch again and the arm would rock between the two. The carried move advances the
+    command, not the measured joints, so an arm held back by a contact cannot stall it. Near the table
+    (TCP below RL_FLOOR) moves are never carried blind: there the gripper is among the objects."""
+
+    pending: np.ndarray | None = None
+    last: np.ndarray | None = None
+
+    def command(self, tcp_goal: np.ndarray, q_current: np.ndarray, tcp_z: float = 1.0) -> np.ndarray | None:
+        if self.pending is not None and tcp_z < RL_FLOOR:
+            self.pending = None
+        if self.pending is not None:
+            q = limit_joint_step(self.pending, self.last if self.last is not None else q_current)
+            if np.array_equal(q, self.pending):
+                self.pending = None
+            self.last = q
+            return q
+        result = ik_tcp_nearest(tcp_goal, q_current)
+        if not result.reachable:
+            return None
+        if np.any(np.abs(result.q - q_current) > MAX_JOINT_STEP) and tcp_z >= RL_FLOOR:
+            self.pending = result.q
+        self.last = limit_joint_step(result.q, q_current)
+        return self.last

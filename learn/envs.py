@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, fields, replace
 import gymnasium as gym
 import numpy as np
 
-from learn.control import ACT_DIM, OBS_DIM, GeometryController, joint_command, observation, rl_goal
+from learn.control import ACT_DIM, OBS_DIM, GeometryController, JointMotion, observation, rl_goal
 from learn.reward import RewardConfig, StepEvents, reward_terms
 from planning.adaptive import Mode, choose_mode
 from twin.cell import Cell, CellConfig, CellState
@@ -105,7 +105,7 @@ class TwinCellEnv(gym.Env):
     # -- one cell step ----------------------------------------------------------------------
     def _cell_step(self, tcp_goal: np.ndarray, gripper_open: bool) -> tuple[float, bool, bool]:
         before = self._state
-        q = joint_command(tcp_goal, before.qpos)
+        q = self._joints.command(tcp_goal, before.qpos, float(before.tcp_pose[2, 3]))
         if q is None:
             q = before.qpos  # unreachable: hold still
             self._ik_failures += 1
@@ -144,6 +144,7 @@ class TwinCellEnv(gym.Env):
             self.episode_seed = int(options.get("cell_seed", self.np_random.integers(TRAIN_SEED_LIMIT)))
             self._state = self.cell.reset(self.episode_seed)
             self._geometry = GeometryController(self.config.task, self.config.d_s)
+            self._joints = JointMotion()
             self._cell_steps = self._geometry_steps = self._ik_failures = 0
             self._return = 0.0
             r, terminated, truncated = self._geometry_until_rl()

@@ -68,11 +68,20 @@ def main() -> None:
     parser.add_argument("--twin-steps", type=int, default=100_000)
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-only", action="store_true",
+                        help="re-evaluate the shipped files (after a change to the twin or the controller)")
     args = parser.parse_args()
     tasks = TASKS if args.tasks == ["all"] else args.tasks
     manifest = read_manifest()
     for task in tasks:
-        entry = ship(task, Path(args.runs), args.kinematic_steps, args.twin_steps, args.episodes, args.seed)
+        if args.eval_only:
+            entry = manifest["policies"][task]
+            evaluation = _run([sys.executable, "-m", "twincell.cli", "eval", "--task", task, "--policy",
+                               str(POLICY_DIR / entry["file"]), "--episodes", str(args.episodes), "--json"])
+            evaluation.pop("_wall")
+            entry["evaluation"] = evaluation
+        else:
+            entry = ship(task, Path(args.runs), args.kinematic_steps, args.twin_steps, args.episodes, args.seed)
         manifest.setdefault("policies", {})[task] = entry
         MANIFEST.write_text(json.dumps(manifest, indent=2) + "\n")
         ev = entry["evaluation"]

@@ -6,6 +6,9 @@ Examples::
     twincell scripted --task pick_place --episodes 50 --obstacle bar --motion 2d --json
     twincell snapshot --task drawer_open --seed 3 -o view.png      # also writes view_depth.png
     twincell urdf -o jaka_zu3.urdf
+    twincell train --task pick_place --steps 300000 -o runs/pp
+    twincell eval --task pick_place --episodes 200 --json
+    twincell perceive --task all --motion 2d --frames 60 --json
 
 Every error twincell raises on purpose becomes one line on stderr and exit code 2.
 """
@@ -172,6 +175,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_planner_options(p)
     _add_cell_options(p)
     p.set_defaults(func=cmd_eval)
+
+    from capture.perception.cli import add_perceive_parser
+
+    add_perceive_parser(sub)
 
     p = sub.add_parser("urdf", help="write the generated JAKA Zu3 + gripper URDF for viewers")
     p.add_argument("-o", "--output", default="jaka_zu3.urdf")

@@ -105,3 +105,24 @@ def test_fast_vec_env_counts_cell_steps_and_reports_outcomes():
         assert all(i["step_cell_steps"] >= 1 for i in infos)
         outcomes += [(i["success"], i["collision"], i["overtime"]) for i in infos if "success" in i]
     assert outcomes and all(sum(o) == 1 for o in outcomes)
+
+
+def test_joint_motion_limits_speed_and_carries_a_long_move_through():
+    from learn.control import MAX_JOINT_STEP, JointMotion
+    from planning import kinematics, zu3
+
+    q0 = zu3.HOME_Q.copy()
+    q1 = q0 + np.array([1.0, 0, 0, 0, 0, 0])  # a base turn of 1 rad: many steps at the rated speed
+    goal = kinematics.tcp_pose(q1)
+    motion = JointMotion()
+    assert np.allclose(motion.command(kinematics.tcp_pose(q0), q0, tcp_z=0.3), q0) and motion.pending is None
+    q = motion.command(goal, q0, tcp_z=0.3)
+    assert motion.pending is not None and np.all(np.abs(q - q0) <= MAX_JOINT_STEP + 1e-12)
+    steps = 1
+    while motion.pending is not None and steps < 100:
+        q = motion.command(goal, q0, tcp_z=0.3)  # the arm is held back: the command still advances
+        steps += 1
+    assert np.allclose(q, q1) and steps == int(np.ceil(1.0 / MAX_JOINT_STEP[0]))
+    near_table = JointMotion()
+    near_table.command(goal, q0, tcp_z=0.05)
+    assert near_table.pending is None  # never carried blind among the objects

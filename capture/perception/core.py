@@ -1,0 +1,417 @@
+"""Perception as a pure function: one RGB-D frame in, labelled 6D poses out (no bus, no clock).
+
+Pipeline: back-project the depth to world points; keep what stands above the known table plane z=0 in
+the workspace (minus optional excluded boxes, e.g. the robot's own links); split it into colour-class
+masks (OpenCV HSV thresholds) cut at depth edges; fit every known model whose colours match to each
+mask (global yaw search, then ICP to the model's surfaces and the mask's outline; the thin obstacle from
+its top face); label by the mean of the top-10 view scores, the highest wins; a mask that no model scores
+``min_score`` for is an unknown object. Where the obstacle passes in front of an object, the object's
+pieces on either side of it are joined into one mask, and the hidden part of the model counts neither
+for nor against it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from capture.perception.camera import CameraFrame
+from capture.perception.fit import Views, fit_model, fit_plate, label_score, model_sdf, refine, view_scores
+from capture.perception.models import MODELS, ObjectModel
+from twincell.errors import ConfigError
+
+__all__ = ["PerceptionConfig", "Detection", "UnknownObject", "PerceptionResult", "perceive", "COLOR_CLASSES",
+           "color_classes"]
+
+COLOR_CLASSES = ("other", "red", "yellow", "blue", "brown", "dark", "white")
+CLASS_ID = {name: i for i, name in enumerate(COLOR_CLASSES)}
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """Settings of ``perceive``. ``objects``: labels of the known models to look for (default all);
+    ``workspace``: (xmin, xmax, ymin, ymax, zmax) of the world box that is searched; ``table_clearance``:
+    height above z=0 below which a point is table; ``depth_edge``: a depth jump (m) between neighbouring
+    pixels that separates masks; ``min_pixels``/``min_unknown_pixels``: smallest mask fitted / reported as
+    unknown; ``max_points``: points per mask used by the fit; ``n_yaw``: yaw hypotheses of the global
+    search per symmetry period; ``top_k``: view scores averaged for the label; ``min_score``: a mask whose
+    best label score is lower is an unknown object; ``sigma0``/``sigma2``: the depth noise the tolerances
+    assume; ``silhouette``/``max_outline``: refine targets on their outline rays (how many per side)."""
+
+    width: int = 640
+    height: int = 480
+    objects: tuple[str, ...] = tuple(MODELS)
+    workspace: tuple[float, float, float, float, float] = (0.15, 0.80, -0.55, 0.55, 0.55)
+    table_clearance: float = 0.006
+    depth_edge: float = 0.03
+    min_pixels: int = 40
+    min_unknown_pixels: int = 150
+    max_points: int = 800
+    n_yaw: int = 12
+    top_k: int = 10
+    min_score: float = 0.7
+    sigma0: float = 0.001
+    sigma2: float = 0.002
+    silhouette: bool = True
+    max_outline: int = 80
+
+    def __post_init__(self) -> None:
+        if self.width < 16 or self.height < 16:
+            raise ConfigError(f"image size must be at least 16x16, got {self.width}x{self.height}")
+        unknown = [o for o in self.objects if o not in MODELS]
+        if unknown:
+            raise ConfigError(f"unknown object labels {unknown}; valid labels: {', '.join(MODELS)}")
+        if len(self.workspace) != 5 or not np.all(np.isfinite(np.asarray(self.workspace, float))):
+            raise ConfigError(f"workspace must be 5 finite numbers (xmin, xmax, ymin, ymax, zmax), got {self.workspace}")
+        x0, x1, y0, y1, z1 = self.workspace
+        if not (x0 < x1 and y0 < y1 and z1 > self.table_clearance):
+            raise ConfigError(f"workspace must be (xmin < xmax, ymin < ymax, zmax > clearance), got {self.workspace}")
+        if not 0.0 < self.min_score < 1.0:
+            raise ConfigError(f"min_score must lie in (0, 1), got {self.min_score}")
+        if self.top_k < 1 or self.n_yaw < 1 or self.min_pixels < 1 or self.max_points < 20 or self.max_outline < 5:
+            raise ConfigError("top_k, n_yaw and min_pixels must be >= 1, max_points >= 20 and max_outline >= 5")
+        if self.table_clearance <= 0 or self.depth_edge <= 0 or self.sigma0 < 0 or self.sigma2 < 0:
+            raise ConfigError("table_clearance and depth_edge must be > 0, sigma0 and sigma2 >= 0")
+
+
+@dataclass(frozen=True)
+class Detection:
+    """A known object: its label, pose (4x4 world, in the twin's convention: what ``CellState.target_pose``
+    or ``obstacle_pose`` says), label score, mask size, kind ("target", "obstacle" or "fixture") and the
+    label score of every model that was tried on the mask."""
+
+    label: str
+    pose: np.ndarray
+    score: float
+    pixel_count: int
+    kind: str = "target"
+    scores: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class UnknownObject:
+    """Something in the workspace that no known model explains: median world point, extent (m) of its
+    points, mask size, and the best of the models tried with its (too low) label score."""
+
+    centroid: np.ndarray
+    extent: np.ndarray
+    pixel_count: int
+    best_label: str | None
+    best_score: float
+
+
+@dataclass(frozen=True)
+class PerceptionResult:
+    """What ``perceive`` found: known objects (one per label at most), unknown objects, and why nothing
+    was looked at (``reason``: a bad frame) or found."""
+
+    detections: list[Detection]
+    unknown: list[UnknownObject]
+    reason: str | None = None
+
+    def by_label(self, label: str) -> Detection | None:
+        """The detection of ``label``, or None."""
+        found = [d for d in self.detections if d.label == label]
+        return max(found, key=lambda d: d.score) if found else None
+
+
+_HSV_RANGES = (  # (class, lower HSV, upper HSV), OpenCV's H in [0, 180); later rows win
+    ("red", (0, 100, 60), (8, 255, 255)),
+    ("red", (170, 100, 60), (179, 255, 255)),
+    ("yellow", (19, 110, 80), (34, 255, 255)),
+    ("blue", (95, 115, 60), (125, 255, 255)),
+    ("brown", (10, 35, 70), (19, 149, 255)),
+    ("dark", (0, 0, 0), (179, 49, 149)),
+    ("white", (0, 0, 150), (179, 49, 255)),
+)
+
+
+def color_classes(color: np.ndarray) -> np.ndarray:
+    """Per-pixel colour class id (index into ``COLOR_CLASSES``) from HSV thresholds; 0 = other."""
+    hsv = cv2.cvtColor(np.ascontiguousarray(color), cv2.COLOR_RGB2HSV)
+    out = np.zeros(hsv.shape[:2], np.uint8)
+    for name, lo, hi in _HSV_RANGES:
+        out[cv2.inRange(hsv, lo, hi).view(bool)] = CLASS_ID[name]
+    return out
+
+
+def _check(frame: CameraFrame, config: PerceptionConfig) -> str | None:
+    """Why a frame cannot be used, or None."""
+    color, depth, k = getattr(frame, "color", None), getattr(frame, "depth", None), getattr(frame, "intrinsics", None)
+    if not isinstance(color, np.ndarray) or not isinstance(depth, np.ndarray):
+        return "frame has no colour or depth array"
+    if color.ndim != 3 or color.shape[2] != 3 or color.dtype != np.uint8:
+        return f"colour must be (H,W,3) uint8, got {color.dtype} {color.shape}"
+    if depth.ndim != 2:
+        return f"depth must be (H,W), got shape {depth.shape}"
+    if color.shape[:2] != depth.shape:
+        return f"colour {color.shape[1]}x{color.shape[0]} and depth {depth.shape[1]}x{depth.shape[0]} do not match"
+    if depth.shape != (config.height, config.width):
+        return f"frame is {depth.shape[1]}x{depth.shape[0]}, expected {config.width}x{config.height}"
+    if not isinstance(k, np.ndarray) or k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] <= 0 or k[1, 1] <= 0:
+        return "intrinsics must be a finite 3x3 matrix with positive focal lengths"
+    pose = np.asarray(frame.camera_pose)
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        return "camera pose must be a finite 4x4 matrix"
+    if not np.issubdtype(depth.dtype, np.floating):
+        return f"depth must be float metres, got {depth.dtype}"
+    return None
+
+
+def _boxes_mask(points: np.ndarray, boxes) -> np.ndarray:
+    """Points (M,3) inside any of the (pose 4x4, half extents 3) boxes (an axis-aligned pre-test first)."""
+    inside = np.zeros(len(points), bool)
+    for pose, half in boxes:
+        pose, half = np.asarray(pose, float), np.asarray(half, float)
+        reach = np.abs(pose[:3, :3]) @ half  # half extents of the box's world-aligned bounds
+        near = np.all(np.abs(points - pose[:3, 3]) <= reach, axis=1)
+        idx = np.nonzero(near)[0]
+        if len(idx):
+            q = (points[idx] - pose[:3, 3]) @ pose[:3, :3]
+            inside[idx[np.all(np.abs(q) <= half, axis=1)]] = True
+    return inside
+
+
+_RAY_CACHE: dict[bytes, np.ndarray] = {}
+
+
+def _world_rays(k: np.ndarray, pose: np.ndarray, hgt: int, wid: int) -> np.ndarray:
+    """(H,W,3) float32 world directions of the pixels' rays, scaled so that depth times ray is the offset."""
+    key = k.tobytes() + pose[:3, :3].tobytes() + bytes([hgt % 256, hgt // 256, wid % 256, wid // 256])
+    rays = _RAY_CACHE.get(key)
+    if rays is None:
+        u, v = np.meshgrid(np.arange(wid, dtype=np.float64), np.arange(hgt, dtype=np.float64))
+        cam = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], axis=-1)
+        rays = (cam @ pose[:3, :3].T).astype(np.float32)
+        if len(_RAY_CACHE) > 8:
+            _RAY_CACHE.clear()
+        _RAY_CACHE[key] = rays
+    return rays
+
+
+def perceive(frame: CameraFrame, config: PerceptionConfig = PerceptionConfig(),
+             exclude_boxes=None) -> PerceptionResult:
+    """Detect and localise the known objects of one frame. ``exclude_boxes``: (pose 4x4, half extents)
+    pairs of known bodies to ignore, such as the robot's links (``evaluate.robot_boxes``); without them the
+    arm's parts in the workspace are reported as unknown objects. Never raises on bad input: an unusable
+    frame gives no detection and ``reason`` says why."""
+    why = _check(frame, config)
+    if why is not None:
+        return PerceptionResult([], [], why)
+    try:
+        return _perceive(frame, config, exclude_boxes)
+    except (np.linalg.LinAlgError, FloatingPointError, cv2.error) as exc:  # degenerate numerics: no result
+        return PerceptionResult([], [], f"perception failed on this frame: {type(exc).__name__}: {exc}")
+
+
+def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> PerceptionResult:
+    depth = np.nan_to_num(np.asarray(frame.depth, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    depth[depth < 0] = 0.0
+    valid = depth > 0
+    if not valid.any():
+        return PerceptionResult([], [], "depth frame has no valid return")
+    k, pose = np.asarray(frame.intrinsics, float), np.asarray(frame.camera_pose, float)
+    hgt, wid = depth.shape
+
+    # World points of every pixel (rays cached per camera); what stands on the table in the workspace.
+    rays = _world_rays(k, pose, hgt, wid)
+    points_img = depth[..., None] * rays + pose[:3, 3].astype(np.float32)
+    wx, wy, wz = points_img[..., 0], points_img[..., 1], points_img[..., 2]
+    x0, x1, y0, y1, z1 = config.workspace
+    keep = valid & (wz > config.table_clearance) & (wz < z1) & (wx > x0) & (wx < x1) & (wy > y0) & (wy < y1)
+    hidden = np.zeros((hgt, wid), np.uint8)  # pixels of excluded bodies: what is behind them is unseen
+    if exclude_boxes:
+        kv, ku = np.nonzero(keep)
+        cand = points_img[kv, ku]
+        lo = np.min([np.asarray(p)[:3, 3] - np.abs(np.asarray(p)[:3, :3]) @ np.asarray(h) for p, h in exclude_boxes], axis=0)
+        hi = np.max([np.asarray(p)[:3, 3] + np.abs(np.asarray(p)[:3, :3]) @ np.asarray(h) for p, h in exclude_boxes], axis=0)
+        near = np.nonzero(np.all((cand >= lo) & (cand <= hi), axis=1))[0]
+        inside = near[_boxes_mask(cand[near].astype(np.float64), exclude_boxes)]
+        keep[kv[inside], ku[inside]] = False
+        hidden[kv[inside], ku[inside]] = 1
+    above = keep.view(np.uint8)
+    blocked = (valid & ~keep).view(np.uint8)
+    # Dropouts inside an object: close small holes, but never over pixels known to be table or excluded.
+    above = cv2.morphologyEx(above, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) & (1 - blocked)
+
+    # Depth edges cut masks where one surface passes in front of another.
+    # (a dropout between two surfaces takes its farthest neighbour's depth, so that the gap is an edge too)
+    filled = np.where(valid, depth, cv2.dilate(depth, np.ones((3, 3), np.uint8)))
+    dd = np.where(filled > 0, filled, np.nan)
+    edge = np.zeros((hgt, wid), bool)
+    with np.errstate(invalid="ignore"):
+        jx = np.abs(np.diff(dd, axis=1)) > config.depth_edge
+        jy = np.abs(np.diff(dd, axis=0)) > config.depth_edge
+    edge[:, 1:] |= jx
+    edge[:, :-1] |= jx
+    edge[1:, :] |= jy
+    edge[:-1, :] |= jy
+
+    classes = color_classes(np.asarray(frame.color))
+    views = Views(depth, classes, CLASS_ID, k, pose, config.sigma0, config.sigma2,
+                  cv2.dilate(hidden, np.ones((5, 5), np.uint8)).astype(bool) if hidden.any() else None)
+    models = [MODELS[name] for name in config.objects]
+    candidate = (above.astype(bool) & ~edge)
+    found: list[tuple] = []   # (label, parameters, score, pixels, all scores, (points, tolerances))
+    rest: list[tuple] = []    # masks no model explains
+    unknown: list[UnknownObject] = []
+    rng = np.random.default_rng(0)
+    occluder = np.zeros((hgt, wid), np.uint8)  # the obstacle's pixels, once it is found
+    # The obstacle (white) first: where it passes in front of an object, the object's visible pieces on
+    # either side of it are joined through its pixels into one mask.
+    for cname in ("white", *[c for c in COLOR_CLASSES if c != "white"]):
+        cid = CLASS_ID[cname]
+        mask = (candidate & (classes == cid)).astype(np.uint8)
+        if not mask.any():
+            continue
+        bridged = mask | occluder if cname != "white" and occluder.any() else mask
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(bridged, connectivity=8)
+        if bridged is not mask:
+            labels = np.where(mask.astype(bool), labels, 0)
+        for comp in range(1, count):
+            sub = labels[stats[comp, 1]:stats[comp, 1] + stats[comp, 3], stats[comp, 0]:stats[comp, 0] + stats[comp, 2]]
+            npix = int((sub == comp).sum()) if bridged is not mask else int(stats[comp, cv2.CC_STAT_AREA])
+            if npix < config.min_pixels:
+                continue
+            pv, pu = np.nonzero(sub == comp)
+            pv, pu = pv + stats[comp, 1], pu + stats[comp, 0]
+            has = valid[pv, pu]
+            pts = points_img[pv[has], pu[has]].astype(np.float64)
+            if len(pts) < 20:
+                continue
+            take = min(len(pts), config.max_points)
+            sel = pts[rng.choice(len(pts), take, replace=False)]  # shuffled: fits use leading subsets
+            sel_depth = (sel - pose[:3, 3]) @ pose[:3, :3][:, 2]
+            tol = views.tol(sel_depth)
+            outline = _outline(labels, comp, stats[comp], keep, depth, rays, config) if config.silhouette else None
+            scores: dict[str, float] = {}
+            fits: dict[str, np.ndarray] = {}
+            seg_lo, seg_hi = np.percentile(sel[:300], [3, 97], axis=0)
+            for model in models:
+                if cname not in model.colors or not _could_be(model, seg_lo, seg_hi):
+                    continue
+                if model.kind == "obstacle":
+                    plate = fit_plate(model, np.column_stack([pu, pv]).astype(float), pts, views)
+                    if plate is None:
+                        continue
+                    theta, agreement = plate
+                    s = label_score(model, theta, [], sel[:300], tol[:300], views, config.top_k)
+                    # Of two plates that explain the view, the one that needs less unseen area wins.
+                    fits[model.label], scores[model.label] = theta, s * (0.9 + 0.1 * agreement)
+                else:
+                    theta, score, _ = fit_model(model, sel, tol, views, config.n_yaw, config.top_k,
+                                                outline if config.silhouette else None)
+                    fits[model.label], scores[model.label] = theta, score
+            best = max(scores, key=scores.get) if scores else None
+            if best is not None and scores[best] >= config.min_score:
+                found.append((best, fits[best], scores[best], npix, scores, (sel, tol)))
+                if MODELS[best].kind == "obstacle":
+                    occluder[pv, pu] = 1
+                    occluder = cv2.dilate(occluder, np.ones((5, 5), np.uint8))
+            elif npix >= config.min_unknown_pixels:
+                rest.append((sel, tol, npix, best, scores.get(best, 0.0) if best else 0.0))
+    found, duplicates = _one_per_label(found)
+    rest += [(sel, tol, npix, label, score) for label, _, score, npix, _, (sel, tol) in duplicates
+             if npix >= config.min_unknown_pixels]
+    _mount_levers(found, views)
+    detections = [Detection(label, MODELS[label].reported_pose(theta), score, npix, MODELS[label].kind, scores)
+                  for label, theta, score, npix, scores, _ in found]
+    for sel, tol, npix, best, best_score in rest:
+        # A fragment that a detected object explains (a shaded side face, say) is part of it, not unknown.
+        if any((np.abs(model_sdf(MODELS[label], sel[:300], theta[None])[0]) < tol[:300]).mean() > 0.6
+               for label, theta, *_ in found):
+            continue
+        unknown.append(UnknownObject(np.median(sel, axis=0), np.ptp(sel, axis=0), npix, best, best_score))
+    return PerceptionResult(detections, unknown, None if detections or unknown else "no object found")
+
+
+def _could_be(model: ObjectModel, seg_lo: np.ndarray, seg_hi: np.ndarray, margin: float = 0.012) -> bool:
+    """Cheap rejection before any fit: a mask higher or wider than the model can be is not that model."""
+    reach = model.samples if "joint" in model.free else model.samples[:, :2]  # a lever sweeps its length
+    radius = float(np.linalg.norm(reach, axis=1).max())
+    if model.kind == "obstacle":
+        return float(np.hypot(*(seg_hi[:2] - seg_lo[:2]))) <= 2 * radius + margin
+    z_lo = model.defaults[2] + float(model.samples[:, 2].min())
+    z_hi = model.defaults[2] + float(np.linalg.norm(model.samples, axis=1).max() if "joint" in model.free
+                                     else model.samples[:, 2].max())
+    if "z" in model.free:
+        z_lo, z_hi = z_lo + model.z_range[0] - model.defaults[2], z_hi + model.z_range[1] - model.defaults[2]
+    if seg_hi[2] > z_hi + margin or seg_lo[2] < z_lo - margin:
+        return False
+    return float(np.hypot(*(seg_hi[:2] - seg_lo[:2]))) <= 2 * radius + margin
+
+
+def _outline(labels: np.ndarray, comp: int, stat: np.ndarray, above: np.ndarray, depth: np.ndarray,
+             rays: np.ndarray, config: PerceptionConfig):
+    """World rays of a mask's border pixels and of the background pixels just outside it (only where the
+    background is farther away, so that an occluder's edge is not taken for the object's outline)."""
+    hgt, wid = labels.shape
+    x0, y0 = max(stat[0] - 2, 0), max(stat[1] - 2, 0)
+    x1, y1 = min(stat[0] + stat[2] + 2, wid), min(stat[1] + stat[3] + 2, hgt)
+    m = (labels[y0:y1, x0:x1] == comp).astype(np.uint8)
+    kernel = np.ones((3, 3), np.uint8)
+    inner = m & (1 - cv2.erode(m, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0))
+    outer = cv2.dilate(m, kernel) & (1 - m)
+    d = depth[y0:y1, x0:x1]
+    seg_depth = d[m.astype(bool)]
+    seg_depth = seg_depth[seg_depth > 0]
+    if len(seg_depth) == 0:
+        return None
+    background = (d > 0) & (~above[y0:y1, x0:x1] | (d > np.percentile(seg_depth, 98) + 0.01))
+    outer = outer.astype(bool) & background
+    vi, ui = np.nonzero(inner)
+    vo, uo = np.nonzero(outer)
+    rng = np.random.default_rng(1)
+    if len(vi) > config.max_outline:
+        k = rng.choice(len(vi), config.max_outline, replace=False)
+        vi, ui = vi[k], ui[k]
+    if len(vo) > config.max_outline:
+        k = rng.choice(len(vo), config.max_outline, replace=False)
+        vo, uo = vo[k], uo[k]
+    if len(vi) < 5 or len(vo) < 5:
+        return None
+    return (rays[vi + y0, ui + x0].astype(np.float64), rays[vo + y0, uo + x0].astype(np.float64))
+
+
+def _one_per_label(found: list[tuple]) -> tuple[list[tuple], list[tuple]]:
+    """Each known object is in the cell once, and one obstacle: keep the best-scoring mask per label (the
+    biggest of the obstacles); the others are returned apart (something else that merely resembles the
+    object, or a fragment of it)."""
+    best: dict[str, tuple] = {}
+    for f in found:
+        if f[0] not in best or (f[2], f[3]) > (best[f[0]][2], best[f[0]][3]):
+            best[f[0]] = f
+    obstacles = [f for f in best.values() if MODELS[f[0]].kind == "obstacle"]
+    if len(obstacles) > 1:  # one obstacle in the cell: the biggest mask is it
+        biggest = max(obstacles, key=lambda f: (f[3], f[2]))
+        best = {k: f for k, f in best.items() if MODELS[k].kind != "obstacle" or f is biggest}
+    kept = {id(f) for f in best.values()}
+    return [best[k] for k in sorted(best)], [f for f in found if id(f) not in kept]
+
+
+def _mount_levers(found: list[tuple], views: Views) -> None:
+    """The switch lever sits on its base: take the (far better determined) yaw of a detected base nearby
+    and refit the lever's pivot and tilt with it."""
+    labels = [f[0] for f in found]
+    if "switch_lever" not in labels or "switch_base" not in labels:
+        return
+    i, j = labels.index("switch_lever"), labels.index("switch_base")
+    lever, base = found[i][1], found[j][1]
+    if np.linalg.norm(lever[:2] - base[:2]) > 0.03:
+        return
+    model = MODELS["switch_lever"]
+    fixed = ObjectModel(model.label, model.parts, ("x", "y", "joint"), model.defaults, model.symmetry, model.kind,
+                        model.report, model.knob_radius, model.joint_range, model.z_range, model.samples, model.normals,
+                        model.sample_part)
+    pts, tol = found[i][5]
+    # (yaw + pi, -tilt) is the same lever: try both tilts at the base's yaw and keep the better fit.
+    theta = np.repeat(lever[None], 2, axis=0)
+    theta[:, 3] = base[3]
+    theta[:, :2] = base[:2]  # the pivot stands over the base's centre
+    theta[:, 4] = [abs(lever[4]), -abs(lever[4])]
+    theta = refine(fixed, pts, theta, 6, delta=0.002, cutoff=0.01)
+    score, _, _ = view_scores(fixed, theta, pts[:300], tol[:300], views)
+    refined = theta[int(np.argmax(score))]
+    found[i] = (found[i][0], refined, *found[i][2:])

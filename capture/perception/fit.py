@@ -1,0 +1,328 @@
+"""Model-based registration: signed distances to the primitives, a batched robust Gauss-Newton (point to
+model-surface ICP) over many pose hypotheses at once, a view score (data-to-model inliers times
+model-to-data confirmation in the depth image), and the thin-plate fit from its top face."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from capture.perception.models import ObjectModel, rot_z
+
+__all__ = ["model_sdf", "refine", "view_scores", "fit_model", "fit_plate", "Views", "Silhouette"]
+
+SIDE_FACE = 1.0  # share of the visible side face that the outline of a thin plate carries
+SILHOUETTE_WEIGHT = 1.0  # outline ray residuals against point-to-surface residuals, in the final refinement
+
+
+def model_sdf(model: ObjectModel, points: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Signed distance (B, N) of world points (N,3) to the model at each of B parameter rows (B,5)."""
+    c, s = np.cos(theta[:, 3:4]), np.sin(theta[:, 3:4])
+    dx = points[None, :, 0] - theta[:, 0:1]
+    dy = points[None, :, 1] - theta[:, 1:2]
+    qx = c * dx + s * dy
+    qy = c * dy - s * dx
+    qz = points[None, :, 2] - theta[:, 2:3]
+    best = None
+    for part in model.parts:
+        if part.tilted:  # q in the lever frame: R_y(joint)^T q
+            cj, sj = np.cos(theta[:, 4:5]), np.sin(theta[:, 4:5])
+            ax, ay, az = cj * qx - sj * qz, qy, sj * qx + cj * qz
+        else:
+            ax, ay, az = qx, qy, qz
+        cx, cy, cz = part.center
+        if part.shape == "box":
+            hx, hy, hz = part.size
+            ex, ey, ez = np.abs(ax - cx) - hx, np.abs(ay - cy) - hy, np.abs(az - cz) - hz
+            ox, oy, oz = np.maximum(ex, 0.0), np.maximum(ey, 0.0), np.maximum(ez, 0.0)
+            sd = np.sqrt(ox * ox + oy * oy + oz * oz) + np.minimum(np.maximum(np.maximum(ex, ey), ez), 0.0)
+        else:
+            dr = np.hypot(ax - cx, ay - cy) - part.size[0]
+            dz = np.abs(az - cz) - part.size[1]
+            sd = np.minimum(np.maximum(dr, dz), 0.0) + np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0))
+        best = sd if best is None else np.minimum(best, sd)
+    return best
+
+
+class Silhouette:
+    """Rays of a mask's outline: ``inside`` rays (the mask's border pixels) must hit the model, ``outside``
+    rays (background just beyond it) must miss it. Each ray is sampled at ``depths`` (rays, S)."""
+
+    def __init__(self, eye: np.ndarray, inside: np.ndarray, outside: np.ndarray, centre: np.ndarray,
+                 radius: float, step: float = 0.002, weight: float = 1.0) -> None:
+        self.n_in, self.weight = len(inside), weight
+        rays = np.concatenate([inside, outside])
+        t_c = (rays @ (centre - eye)) / np.einsum("ij,ij->i", rays, rays)
+        offsets = np.arange(-radius, radius + step / 2, step)
+        depths = t_c[:, None] + offsets[None, :]
+        self.shape = depths.shape
+        self.points = (eye[None, None, :] + depths[..., None] * rays[:, None, :]).reshape(-1, 3)
+
+    def agreement(self, model: ObjectModel, theta: np.ndarray, tol: float = 0.0025) -> float:
+        """Share of the outline's rays that agree with the model at ``theta`` (hit inside, miss outside)."""
+        return float((self.residuals(model, theta[None])[0] < tol).mean())
+
+    def residuals(self, model: ObjectModel, theta: np.ndarray) -> np.ndarray:
+        """(B, rays): how far an inside ray misses the model, how deep an outside ray cuts into it."""
+        m = model_sdf(model, self.points, theta).reshape(len(theta), *self.shape).min(axis=2)
+        return np.concatenate([np.maximum(m[:, :self.n_in], 0.0), np.maximum(-m[:, self.n_in:], 0.0)], axis=1)
+
+
+def refine(model: ObjectModel, points: np.ndarray, theta: np.ndarray, iterations: int,
+           delta: float = 0.003, cutoff: float = 0.02, silhouette: Silhouette | None = None) -> np.ndarray:
+    """Robust Gauss-Newton on the free parameters (Huber below ``delta``, points beyond ``cutoff`` ignored),
+    over the points' distances to the model surface and, if given, the outline's ray residuals."""
+    theta = theta.copy()
+    free = model.free_index
+    nf = len(free)
+    h = 1e-4
+    lo, hi = model.joint_range
+    for _ in range(iterations):
+        b = len(theta)
+        stack = np.repeat(theta[None], nf + 1, axis=0)  # (nf+1, B, 5)
+        for k, idx in enumerate(free):
+            stack[k + 1, :, idx] += h
+        flat = stack.reshape(-1, 5)
+        r_all = model_sdf(model, points, flat)
+        if silhouette is not None:
+            r_all = np.concatenate([r_all, silhouette.weight * silhouette.residuals(model, flat)], axis=1)
+        r_all = r_all.reshape(nf + 1, b, -1)
+        r = r_all[0]
+        jac = np.moveaxis((r_all[1:] - r) / h, 0, -1)  # (B, N, nf)
+        a = np.abs(r)
+        w = np.where(a < delta, 1.0, delta / np.maximum(a, 1e-12)) * (a < cutoff)
+        jw = jac * w[..., None]
+        lhs = np.matmul(jw.transpose(0, 2, 1), jac) + 1e-6 * np.eye(nf)
+        rhs = -np.matmul(jw.transpose(0, 2, 1), r[..., None])[..., 0]
+        step = np.linalg.solve(lhs, rhs[..., None])[..., 0]
+        # Trust region: at most 1 cm and 0.3 rad a step.
+        lin = [i for i, idx in enumerate(free) if idx < 3]
+        ang = [i for i, idx in enumerate(free) if idx >= 3]
+        if lin:
+            n = np.linalg.norm(step[:, lin], axis=1, keepdims=True)
+            step[:, lin] *= np.minimum(1.0, 0.01 / np.maximum(n, 1e-12))
+        if ang:
+            step[:, ang] = np.clip(step[:, ang], -0.3, 0.3)
+        theta[:, free] += step
+        if "joint" in model.free:
+            theta[:, 4] = np.clip(theta[:, 4], lo, hi)
+        if "z" in model.free:
+            theta[:, 2] = np.clip(theta[:, 2], *model.z_range)
+    return theta
+
+
+class Views:
+    """What the scorer needs of a frame: depth, colour classes, intrinsics, camera pose, hidden pixels."""
+
+    def __init__(self, depth: np.ndarray, classes: np.ndarray, class_ids: dict[str, int], k: np.ndarray,
+                 camera_pose: np.ndarray, sigma0: float, sigma2: float, hidden: np.ndarray | None = None) -> None:
+        self.depth, self.classes, self.class_ids = depth, classes, class_ids
+        self.hidden = hidden  # pixels where an excluded body (the robot) hides the scene, or None
+        self.k, self.pose = k, camera_pose
+        self.r_cw = camera_pose[:3, :3].T
+        self.eye = camera_pose[:3, 3]
+        self.sigma0, self.sigma2 = sigma0, sigma2
+
+    def tol(self, z: np.ndarray) -> np.ndarray:
+        """Agreement tolerance at depth z: twice the depth noise plus a millimetre."""
+        return 0.001 + 2.0 * (self.sigma0 + self.sigma2 * z * z)
+
+
+def view_scores(model: ObjectModel, theta: np.ndarray, points: np.ndarray, point_tol: np.ndarray,
+                views: Views) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per hypothesis: (score, inlier fraction, confirmation). Inliers: segment points within tolerance of
+    the model surface. Confirmation: of the model's camera-facing surface samples that project into the
+    image with a depth return and are not hidden behind something nearer, the share where the camera sees
+    that surface (depth within tolerance and the part's colour class)."""
+    r = np.abs(model_sdf(model, points, theta))
+    inlier = (r < point_tol).mean(axis=1)
+    s, n = model.samples, model.normals
+    sx, sy, sz = s[None, :, 0], s[None, :, 1], s[None, :, 2]
+    nx, ny, nz = n[None, :, 0], n[None, :, 1], n[None, :, 2]
+    tilted = np.array([model.parts[i].tilted for i in model.sample_part])
+    if tilted.any():
+        cj, sj = np.cos(theta[:, 4:5]), np.sin(theta[:, 4:5])
+        sx, sz = np.where(tilted, cj * sx + sj * sz, sx), np.where(tilted, cj * sz - sj * sx, sz)
+        nx, nz = np.where(tilted, cj * nx + sj * nz, nx), np.where(tilted, cj * nz - sj * nx, nz)
+    c, si = np.cos(theta[:, 3:4]), np.sin(theta[:, 3:4])
+    pw = np.stack(np.broadcast_arrays(c * sx - si * sy + theta[:, 0:1], si * sx + c * sy + theta[:, 1:2],
+                                      sz + theta[:, 2:3]), axis=-1)
+    nw = np.stack(np.broadcast_arrays(c * nx - si * ny, si * nx + c * ny, nz + 0 * c), axis=-1)
+    to_eye = views.eye - pw
+    facing = (nw * to_eye).sum(axis=-1) > 0.25 * np.linalg.norm(to_eye, axis=-1)
+    pc = (pw - views.eye) @ views.r_cw.T
+    z = pc[..., 2]
+    zs = np.where(z > 1e-3, z, 1.0)
+    u = np.round(views.k[0, 0] * pc[..., 0] / zs + views.k[0, 2]).astype(np.int64)
+    v = np.round(views.k[1, 1] * pc[..., 1] / zs + views.k[1, 2]).astype(np.int64)
+    h, w = views.depth.shape
+    inside = facing & (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    uc, vc = np.clip(u, 0, w - 1), np.clip(v, 0, h - 1)
+    d_obs = views.depth[vc, uc]
+    cls = views.classes[vc, uc]
+    part_cls = np.array([views.class_ids[model.parts[i].color] for i in model.sample_part])
+    tol = views.tol(z)
+    counted = inside & (d_obs > 0) & (d_obs > z - tol)
+    confirmed = counted & (np.abs(d_obs - z) < tol) & (cls == part_cls[None])
+    n_count = counted.sum(axis=1)
+    conf = np.where(n_count >= 8, confirmed.sum(axis=1) / np.maximum(n_count, 1), 0.0)
+    return inlier * conf, inlier, conf
+
+
+def initial_hypotheses(model: ObjectModel, points: np.ndarray, eye: np.ndarray, n_yaw: int) -> np.ndarray:
+    """The global step: a yaw grid over the model's symmetry period (and two lever tilts), placed at the
+    segment's centroid pushed away from the camera by a third of the model's size."""
+    period = 2 * math.pi / max(model.symmetry, 1) if model.symmetry else 2 * math.pi
+    centroid = np.median(points, axis=0)
+    away = centroid[:2] - eye[:2]
+    away /= max(np.linalg.norm(away), 1e-9)
+    reach = np.abs(model.samples[:, :2]).max() / 3
+    base = np.array(model.defaults, dtype=float)
+    base[:2] = centroid[:2] + away * reach
+    if "z" in model.free:
+        base[2] = np.clip(np.percentile(points[:, 2], 90) if model.kind == "target" else centroid[2], *model.z_range)
+    if model.symmetry == 0:  # no yaw to search: start from a ring of positions instead
+        ring = np.arange(n_yaw) / n_yaw * 2 * math.pi
+        theta = np.repeat(base[None], n_yaw, axis=0)
+        theta[:, 0] += 0.004 * np.cos(ring)
+        theta[:, 1] += 0.004 * np.sin(ring)
+        return theta
+    else:
+        yaws = (np.arange(n_yaw) + 0.5) / n_yaw * period - period / 2
+    joints = np.array([-0.4, 0.4]) if "joint" in model.free else np.array([base[4]])
+    grid = np.array([[y, j] for y in yaws for j in joints])
+    theta = np.repeat(base[None], len(grid), axis=0)
+    theta[:, 3], theta[:, 4] = grid[:, 0], grid[:, 1]
+    return theta
+
+
+def fit_model(model: ObjectModel, points: np.ndarray, point_tol: np.ndarray, views: Views,
+              n_yaw: int = 12, top: int = 10, outline=None) -> tuple[np.ndarray, float, float]:
+    """Global yaw search then ICP refinement (and the outline's rays, for targets). Returns (parameters,
+    label score: see ``label_score``, score of the fitted view)."""
+    if model.kind == "fixture":  # context objects: a coarser fit is enough
+        points, point_tol = points[:300], point_tol[:300]
+    theta = initial_hypotheses(model, points, views.eye, n_yaw)
+    # The points come shuffled: coarse subsets for the search, all of them for the final refinement.
+    few, few_tol = points[:100], point_tol[:100]
+    some, some_tol = points[:300], point_tol[:300]
+    theta = refine(model, few, theta, 4, cutoff=0.03)
+    score, _, _ = view_scores(model, theta, few, few_tol, views)
+    order = np.argsort(-score)[:max(top, 1)]
+    theta = refine(model, points[:200], theta[order], 3, cutoff=0.01)
+    score, _, _ = view_scores(model, theta, some, some_tol, views)
+    best = int(np.argmax(score))
+    final = refine(model, points, theta[best:best + 1], 4, delta=0.002, cutoff=0.008)
+    agreement = 1.0
+    if outline is not None and model.kind == "target":
+        radius = float(np.linalg.norm(model.samples, axis=1).max()) + 0.004
+        centre = model.pose_matrix(final[0])[:3, 3]
+        sil = Silhouette(views.eye, outline[0], outline[1], centre, radius, weight=SILHOUETTE_WEIGHT)
+        final = refine(model, points, final, 3, delta=0.002, cutoff=0.008, silhouette=sil)
+        agreement = sil.agreement(model, final[0])  # the outline must fit too: shape, not just surface
+    s_final, _, _ = view_scores(model, final, some, some_tol, views)
+    return (final[0], label_score(model, final[0], score, some, some_tol, views, top) * agreement,
+            float(s_final[0]))
+
+
+def codebook_views(model: ObjectModel, theta: np.ndarray) -> np.ndarray:
+    """Views of the model next to a pose, one codebook step apart (1 degree of yaw, 1 mm): the neighbours
+    a dense codebook of rendered views would hold around the best match."""
+    steps = []
+    if "yaw" in model.free:
+        steps += [(3, math.radians(d)) for d in (-3, -2, -1, 1, 2, 3)]
+    for idx in (0, 1):
+        steps += [(idx, -0.001), (idx, 0.001)]
+    if "z" in model.free:
+        steps += [(2, -0.001), (2, 0.001)]
+    if "yaw" not in model.free:
+        steps += [(i, 2 * d) for i, d in steps if i < 2]
+    out = np.repeat(theta[None], len(steps) + 1, axis=0)
+    for row, (idx, d) in enumerate(steps, start=1):
+        out[row, idx] += d
+    return out
+
+
+def label_score(model: ObjectModel, theta: np.ndarray, hypothesis_scores: np.ndarray, points: np.ndarray,
+                point_tol: np.ndarray, views: Views, top: int = 10) -> float:
+    """The paper's label attribution: the mean of the ``top`` best similarity scores of the mask against the
+    model's views (the refined hypotheses of the global search and the codebook views around the fit)."""
+    near, _, _ = view_scores(model, codebook_views(model, theta), points, point_tol, views)
+    scores = np.sort(np.concatenate([near, np.asarray(hypothesis_scores, float)]))[::-1][:top]
+    return float(scores.mean())
+
+
+def fit_plate(model: ObjectModel, pixels_uv: np.ndarray, points: np.ndarray, views: Views,
+              min_height: float = 0.05) -> tuple[np.ndarray, float] | None:
+    """A thin plate from its top face: a robust horizontal plane for the height, each pixel's ray cut with
+    that plane for an exact outline, the outline's rectangle (corrected for the visible side faces) for
+    x, y and yaw. Returns (parameters (x, y, z, yaw, 0), size agreement in (0, 1]: how little of the model
+    lies beyond the seen outline) or None when this is no plate."""
+    if len(points) < 30:
+        return None
+    thickness = 2 * model.parts[0].size[2]
+    z_top = float(np.median(points[:, 2]))
+    near = np.abs(points[:, 2] - z_top) < 0.01
+    if near.mean() < 0.7:
+        return None
+    centred = points[near] - points[near].mean(axis=0)
+    normal = np.linalg.svd(centred, full_matrices=False)[2][2]
+    if abs(normal[2]) < 0.97:
+        return None
+    top = points[near]
+    z_top = float(np.percentile(top[:, 2], 50))
+    if z_top < min_height:
+        return None
+    k_inv = np.linalg.inv(views.k)
+    rays = np.column_stack([pixels_uv, np.ones(len(pixels_uv))]) @ k_inv.T @ views.pose[:3, :3].T
+    t = (z_top - views.eye[2]) / np.where(np.abs(rays[:, 2]) > 1e-9, rays[:, 2], -1e-9)
+    xy = (views.eye[None, :] + rays * t[:, None])[:, :2]
+    ok = (t > 0) & np.isfinite(t)
+    xy, uv = xy[ok], pixels_uv[ok]
+    if len(xy) < 30:
+        return None
+    (cx, cy), _, angle = cv2.minAreaRect(xy.astype(np.float32))
+    yaw = math.radians(angle)
+    r = rot_z(yaw)[:2, :2]
+    local = (xy - np.array([cx, cy])) @ r
+    lo, hi = local.min(axis=0), local.max(axis=0)
+    eye_local = (views.eye[:2] - np.array([cx, cy])) @ r
+    height = views.eye[2] - z_top
+    for axis in range(2):  # a visible side face stretches the outline toward the camera
+        if eye_local[axis] < lo[axis]:
+            lo[axis] += (lo[axis] - eye_local[axis]) * thickness / (height + thickness) * SIDE_FACE
+        elif eye_local[axis] > hi[axis]:
+            hi[axis] -= (eye_local[axis] - hi[axis]) * thickness / (height + thickness) * SIDE_FACE
+    # A side cut by the image border, or by the robot in front, is not the plate's edge: the plate goes on.
+    hgt, wid = views.depth.shape
+    at_border = (uv[:, 0] <= 1) | (uv[:, 0] >= wid - 2) | (uv[:, 1] <= 1) | (uv[:, 1] >= hgt - 2)
+    if views.hidden is not None:
+        at_border |= views.hidden[uv[:, 1].astype(int), uv[:, 0].astype(int)]
+    cut = np.zeros((2, 2), bool)  # [axis, (lo, hi)]
+    for axis in range(2):
+        for side, edge in ((0, lo[axis]), (1, hi[axis])):
+            on_side = np.abs(local[:, axis] - edge) < 0.004
+            cut[axis, side] = on_side.any() and at_border[on_side].mean() > 0.3
+    half = np.asarray(model.parts[0].size[:2])
+    seen = hi - lo  # the outline's extent, before any cut side is extended
+    best = None
+    for swap in (False, True):  # which outline axis carries the model's x side
+        length = 2 * (half[::-1] if swap else half)
+        a, b = lo.copy(), hi.copy()
+        for axis in range(2):
+            if cut[axis, 0] and not cut[axis, 1]:
+                a[axis] = min(a[axis], b[axis] - length[axis])
+            elif cut[axis, 1] and not cut[axis, 0]:
+                b[axis] = max(b[axis], a[axis] + length[axis])
+        size = b - a
+        mismatch = float(np.abs(size - length).sum())
+        if best is None or mismatch < best[0]:
+            best = (mismatch, swap, a, b, length)
+    _, swap, lo, hi, length = best
+    centre = np.array([cx, cy]) + r @ ((lo + hi) / 2)
+    if swap:
+        yaw += math.pi / 2  # the model's x side lies along the outline's second axis
+    excess = np.maximum(length - seen - 0.005, 0.0).sum()  # model area the camera did not see
+    return np.array([centre[0], centre[1], z_top - thickness / 2, yaw, 0.0]), float(math.exp(-excess / 0.02))

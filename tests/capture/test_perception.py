@@ -1,0 +1,224 @@
+"""Perception: camera sources and their conversions, the noise model, bad input, and accuracy against the
+twin's ground truth on rendered, noisy, moving scenes (the `render` tests need lavapipe or a GPU)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from capture.perception import (CameraFrame, DepthNoise, PerceptionConfig, apply_depth_noise, perceive,
+                                realsense_to_frame)
+from capture.perception.evaluate import EvalConfig, evaluate, orientation_error_deg
+from capture.perception.models import MODELS, rot_z
+from twincell.errors import ConfigError
+
+K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
+
+
+# -- camera sources ------------------------------------------------------------------------------
+def test_realsense_conversion_scales_depth_and_orders_colour():
+    z16 = np.array([[0, 1000], [2500, 65535]], dtype=np.uint16)
+    bgr = np.zeros((2, 2, 3), np.uint8)
+    bgr[..., 0] = 200  # blue in BGR order
+    bgr[..., 2] = 10
+    intr = {"fx": 615.2, "fy": 614.8, "ppx": 321.1, "ppy": 238.9}
+    f = realsense_to_frame(z16, 0.001, bgr, "bgr8", intr, time=1.5, seq=3)
+    assert f.depth.dtype == np.float32
+    np.testing.assert_allclose(f.depth, [[0.0, 1.0], [2.5, 65.535]], rtol=1e-6)
+    assert f.depth[0, 0] == 0.0  # no return stays no return
+    assert (f.color[..., 2] == 200).all() and (f.color[..., 0] == 10).all()  # now RGB
+    np.testing.assert_allclose(f.intrinsics, [[615.2, 0, 321.1], [0, 614.8, 238.9], [0, 0, 1]])
+    assert f.time == 1.5 and f.seq == 3
+    rgb = realsense_to_frame(z16, 0.00025, bgr, "rgb8", SimpleNamespace(**intr))  # an rs.intrinsics look-alike
+    assert (rgb.color == bgr).all() and rgb.depth[0, 1] == pytest.approx(0.25)
+    assert rgb.intrinsics[0, 2] == pytest.approx(321.1)
+
+
+@pytest.mark.parametrize("bad", [
+    dict(depth_z16=np.zeros((2, 2), np.float32)),
+    dict(depth_scale=0.0),
+    dict(color=np.zeros((2, 2), np.uint8)),
+    dict(color_format="yuyv"),
+    dict(intrinsics={"fx": 1.0}),
+    dict(intrinsics={"fx": -1.0, "fy": 1, "ppx": 0, "ppy": 0}),
+])
+def test_realsense_conversion_rejects_bad_buffers(bad):
+    args = dict(depth_z16=np.zeros((2, 2), np.uint16), depth_scale=0.001, color=np.zeros((2, 2, 3), np.uint8),
+                color_format="rgb8", intrinsics={"fx": 1, "fy": 1, "ppx": 0, "ppy": 0}) | bad
+    with pytest.raises(ConfigError):
+        realsense_to_frame(**args)
+
+
+def test_depth_noise_is_seeded_and_depth_proportional():
+    depth = np.full((200, 200), 0.5, np.float32)
+    depth[:, 100:] = 1.2
+    depth[:5, :5] = 0.0
+    color = np.full((200, 200, 3), 128, np.uint8)
+    noise = DepthNoise(dropout=0.05, edge_dropout=1.0)
+    c1, d1 = apply_depth_noise(color, depth, noise, np.random.default_rng(4))
+    c2, d2 = apply_depth_noise(color, depth, noise, np.random.default_rng(4))
+    assert np.array_equal(d1, d2) and np.array_equal(c1, c2)
+    assert (d1[:5, :5] == 0).all()
+    near, far = d1[10:, 10:95], d1[:, 105:]
+    for patch, z in ((near, 0.5), (far, 1.2)):
+        kept = patch[patch > 0]
+        assert abs(kept.mean() - z) < 0.001
+        assert kept.std() == pytest.approx(0.001 + 0.002 * z * z, rel=0.1)
+        assert 0.03 < (patch == 0).mean() < 0.07
+    assert (d1[:, 99:101] == 0).all()  # the depth edge drops out
+    with pytest.raises(ConfigError):
+        DepthNoise(dropout=1.5)
+
+
+# -- bad input ---------------------------------------------------------------------------------------
+def _frame(depth, color=None, k=K):
+    h, w = depth.shape[:2] if depth.ndim >= 2 else (480, 640)
+    color = np.zeros((h, w, 3), np.uint8) if color is None else color
+    return CameraFrame(color=color, depth=depth, intrinsics=k, camera_pose=np.eye(4))
+
+
+@pytest.mark.parametrize("frame, words", [
+    (_frame(np.zeros((480, 640), np.float32)), "no valid"),
+    (_frame(np.full((480, 640), np.nan, np.float32)), "no valid"),
+    (_frame(np.ones((240, 320), np.float32)), "expected 640x480"),
+    (_frame(np.ones((480, 640), np.float32), np.zeros((240, 320, 3), np.uint8)), "do not match"),
+    (_frame(np.ones((480, 640), np.float32), np.zeros((480, 640, 3), np.float32)), "uint8"),
+    (_frame(np.ones((480, 640), np.uint16)), "float"),
+    (_frame(np.ones((480, 640), np.float32), k=np.zeros((3, 3))), "intrinsics"),
+    (CameraFrame(color=None, depth=None, intrinsics=K), "no colour or depth"),
+])
+def test_bad_frames_give_a_reason_not_an_exception(frame, words):
+    result = perceive(frame, PerceptionConfig())
+    assert result.detections == [] and result.unknown == []
+    assert result.reason is not None and words in result.reason
+
+
+def test_garbage_frames_never_raise():
+    rng = np.random.default_rng(0)
+    pose = np.eye(4)
+    pose[:3, 3] = (0.8, -0.5, 0.5)
+    for _ in range(2):
+        depth = rng.uniform(0.2, 1.5, (480, 640)).astype(np.float32)
+        depth[rng.random(depth.shape) < 0.3] = np.nan
+        depth[rng.random(depth.shape) < 0.02] = np.inf
+        depth[rng.random(depth.shape) < 0.02] = -1.0
+        color = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+        result = perceive(CameraFrame(color, depth, K, pose), PerceptionConfig())
+        assert result.detections == []
+
+
+def test_config_is_validated():
+    with pytest.raises(ConfigError, match="unknown object"):
+        PerceptionConfig(objects=("cube", "teapot"))
+    with pytest.raises(ConfigError):
+        PerceptionConfig(min_score=1.5)
+    with pytest.raises(ConfigError):
+        PerceptionConfig(workspace=(1, 0, 0, 1, 1))
+    with pytest.raises(ConfigError):
+        EvalConfig(frames=0)
+
+
+def test_orientation_error_respects_symmetry():
+    r = rot_z(math.radians(90 + 7))
+    assert orientation_error_deg(r, np.eye(3), 4) == pytest.approx(7, abs=1e-6)
+    assert orientation_error_deg(r, np.eye(3), 2) == pytest.approx(83, abs=1e-6)
+    assert orientation_error_deg(r, np.eye(3), 1) == pytest.approx(97, abs=1e-6)
+    assert orientation_error_deg(r, np.eye(3), 0) == pytest.approx(0, abs=1e-6)
+
+
+def test_models_follow_the_twin():
+    from twin.obstacle import OBSTACLE_SHAPES
+    from twin.tasks import CUBE_HALF
+
+    assert MODELS["cube"].parts[0].size == (CUBE_HALF,) * 3
+    for name, size in OBSTACLE_SHAPES.items():
+        assert np.allclose(np.asarray(MODELS[name].parts[0].size) * 2, size)
+    assert {"cube", "bicylinder", "drawer_handle", "switch_lever", "button", "push_cube"} <= set(MODELS)
+
+
+# -- rendered scenes ---------------------------------------------------------------------------
+def _assert_targets(report):
+    assert report["label_accuracy"] >= 0.99, report["objects"]
+    assert report["position_error_mm"]["median"] <= 2.0, report["objects"]
+    assert report["position_error_mm"]["p95"] <= 5.0, report["objects"]
+    assert report["orientation_error_deg"]["median"] <= 2.0, report["objects"]
+
+
+@pytest.mark.render
+@pytest.mark.parametrize("task, obstacle, motion, seed", [
+    ("pick_place", "plate", "1d", 0), ("drawer_open", "bar", "2d", 11), ("light_switch", "plate", "3d", 11),
+    ("button_press", "plate-large", "1d", 11), ("cube_push", "plate", "2d", 11),
+])
+def test_every_task_meets_the_targets_on_noisy_moving_frames(task, obstacle, motion, seed):
+    report = evaluate(EvalConfig(task=task, obstacle=obstacle, motion=motion, frames=8, frames_per_seed=4, seed=seed,
+                                 steps_between=4))
+    target = {"pick_place": "cube", "drawer_open": "drawer_handle", "light_switch": "switch_lever",
+              "button_press": "button", "cube_push": "push_cube"}[task]
+    assert report["objects"].get(target, {}).get("scored", 0) >= 1 or task == "pick_place"
+    _assert_targets(report)
+    if task == "pick_place":  # both the cube and the bicylinder are in the cell and told apart
+        assert {"cube", "bicylinder"} <= set(report["objects"])
+        assert all(report["objects"][k]["label_accuracy"] == 1.0 for k in ("cube", "bicylinder"))
+
+
+@pytest.mark.render
+@pytest.mark.parametrize("task, kind", [
+    ("cube_push", "box"), ("light_switch", "sphere"),  # colours no model has
+    ("cube_push", "red-sphere"), ("drawer_open", "red-box"),  # the cube's colour, other shapes
+])
+def test_foreign_object_is_unknown_never_a_known_label(task, kind):
+    report = evaluate(EvalConfig(task=task, motion="2d", frames=6, frames_per_seed=3, seed=5, foreign=kind))
+    assert report["foreign_frames"] >= 4
+    assert report["unknown_recall"] == 1.0
+    assert report["foreign_mislabelled"] == 0
+    assert report["label_accuracy"] >= 0.99
+
+
+@pytest.mark.render
+def test_target_half_hidden_by_the_obstacle_is_still_found():
+    import sapien
+
+    from capture.perception.camera import SapienCameraSource
+    from capture.perception.evaluate import robot_boxes
+    from twin.cell import CAMERA_EYE, Cell, CellConfig
+
+    cell = Cell(CellConfig(task="pick_place", obstacle="plate", render=True))
+    state = cell.reset(2)
+    target = state.target_pose[:3, 3]
+    eye = np.asarray(CAMERA_EYE)
+    # Put the plate on the camera's line of sight to the cube, shifted so that it hides part of it.
+    s = (0.18 - eye[2]) / (target[2] - eye[2])
+    on_line = eye + s * (target - eye)
+    cell.obstacle.set_pose(sapien.Pose(on_line + np.array([0.0, -0.045, 0.0])))
+    source = SapienCameraSource(cell, DepthNoise(), seed=1)
+    frame = source.read()
+    seg, labels = source.last_raw.segmentation, source.last_raw.labels
+    cube_id = cell.task.target_entity.per_scene_id
+    seen = int((seg == cube_id).sum())
+    result = perceive(frame, PerceptionConfig(), exclude_boxes=robot_boxes(cell))
+    det = result.by_label(cell.task.target_label)
+    assert 30 < seen, "the cube must be partly visible for this test"
+    assert det is not None, result
+    assert np.linalg.norm(det.pose[:3, 3] - target) < 0.005
+    assert result.by_label("plate") is not None
+    assert not result.unknown
+
+
+@pytest.mark.render
+def test_perceive_verb_prints_the_json_report(capsys):
+    from capture.perception.cli import add_perceive_parser
+
+    parser = argparse.ArgumentParser()
+    add_perceive_parser(parser.add_subparsers(dest="verb"))
+    args = parser.parse_args(["perceive", "--task", "cube_push", "--frames", "2", "--seed", "3", "--foreign", "box", "--json"])
+    assert args.func(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) >= {"position_error_mm", "orientation_error_deg", "label_accuracy", "fps"}
+    assert out["label_accuracy"] == 1.0 and out["position_error_mm"]["median"] < 2.0
+    with pytest.raises(SystemExit):
+        parser.parse_args(["perceive", "--task", "cube_push", "--frames", "0"])

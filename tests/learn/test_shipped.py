@@ -1,0 +1,39 @@
+"""The shipped policies: one per task, matching the manifest, loadable, and used by `twincell eval`."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from learn.policy import file_sha256, load_policy
+from learn.shipped import POLICY_DIR, read_manifest, shipped_policy
+from twin.tasks import TASKS
+from twincell.cli import main
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_every_task_has_a_shipped_policy_matching_its_manifest(task):
+    entry = read_manifest()["policies"][task]
+    path = shipped_policy(task)
+    assert file_sha256(path) == entry["sha256"]
+    policy = load_policy(path, task)
+    assert policy.meta["mode"] == "adaptive" and policy.meta["env"]["d_t"] == pytest.approx(0.29)
+    assert entry["cell_steps"] <= 1_000_000
+    assert entry["command"].startswith("python -m learn.ship") and entry["commands"]
+    assert entry["evaluation"]["episodes"] == 200
+
+
+def test_eval_without_policy_uses_the_shipped_one(capsys):
+    assert main(["eval", "--task", "button_press", "--episodes", "2", "--workers", "1", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["task"] == "button_press" and result["episodes"] == 2
+
+
+def test_a_missing_shipped_policy_says_how_to_make_one(monkeypatch, tmp_path):
+    import learn.shipped as shipped
+
+    monkeypatch.setattr(shipped, "MANIFEST", tmp_path / "manifest.json")
+    with pytest.raises(Exception, match="twincell train --task cube_push"):
+        shipped.shipped_policy("cube_push")
+    assert POLICY_DIR.is_dir()

@@ -1,0 +1,31 @@
+"""Training: the same seed gives the same policy, and a run leaves its curve, plot and summary."""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+
+import torch
+
+from learn.envs import EnvConfig
+from learn.train import TrainConfig, train
+
+
+def _weights(path) -> list[torch.Tensor]:
+    state = torch.load(io.BytesIO(zipfile.ZipFile(path).read("weights.pt")), weights_only=True)
+    return list(state["actor"].values())
+
+
+def test_same_seed_same_policy_and_the_run_folder_is_complete(tmp_path):
+    config = TrainConfig(env=EnvConfig(task="button_press"), steps=12_000, seed=5, n_envs=16)
+    a = train(config, tmp_path / "a", progress=False)
+    b = train(config, tmp_path / "b", progress=False)
+    assert all(torch.equal(x, y) for x, y in zip(_weights(a["policy"]), _weights(b["policy"])))
+    assert a["cell_steps"] >= 12_000 and a["agent_steps"] <= a["cell_steps"]
+    for name in ("learning_curve.csv", "learning_curve.png", "train.json"):
+        assert (tmp_path / "a" / name).is_file()
+    assert json.loads((tmp_path / "a" / "train.json").read_text())["env"]["task"] == "button_press"
+    c = train(TrainConfig(env=EnvConfig(task="button_press"), steps=12_000, seed=6, n_envs=16), tmp_path / "c",
+              progress=False)
+    assert not all(torch.equal(x, y) for x, y in zip(_weights(a["policy"]), _weights(c["policy"])))
