@@ -50,19 +50,24 @@ def main() -> None:
                 with open(path) as f:
                     curves[f"{task} ({stage or 'twin'})"] = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
     lines += ["", "Reproduce a row: the `command` of its entry in `learn/policies/manifest.json`.", ""]
-    pure = sorted(Path(args.runs).glob("*_pure/eval.json"))
+    pure = sorted(Path(args.runs).glob("*_pure/train.json"))
     if pure:
-        lines += ["## Pure PPO (the policy acts on every step), same budget", "",
-                  "| task | success | mean steps | collision | overtime | paper adaptive PPO | training |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += ["## Pure PPO (the policy acts on every step)", "",
+                  "| task | training success, last 100 episodes (kinematic cell) | twin evaluation | training |",
+                  "|---|---|---|---|"]
         for path in pure:
-            ev = json.loads(path.read_text())
-            summary = json.loads((path.parent / "train.json").read_text())
-            lines.append(_row(ev["task"], ev, f"{summary['cell_steps']:,} cell steps, {summary['wall_clock_s']:.0f} s"))
+            summary = json.loads(path.read_text())
             with open(path.parent / "learning_curve.csv") as f:
-                curves[f"{ev['task']} (pure)"] = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
-        lines += ["", "Reproduce: `twincell train --task T --mode pure --steps 300000 -o runs/T_pure` then "
-                  "`twincell eval --task T --mode pure --policy runs/T_pure/policy.policy --episodes 100 --json`.", ""]
+                rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+            curves[f"{summary['task']} (pure)"] = rows
+            ev_path = path.parent / "eval.json"
+            ev = json.loads(ev_path.read_text()) if ev_path.is_file() else None
+            twin = (f"{ev['success_rate']:.1%} success, {ev['collision_rate']:.1%} collision, {ev['overtime_rate']:.1%} "
+                    f"overtime ({ev['episodes']} episodes)") if ev else "not run"
+            lines.append(f"| {summary['task']} | {rows[-1]['success_rate']:.1%} | {twin} | "
+                         f"{summary['cell_steps']:,} cell steps, {summary['wall_clock_s']:.0f} s |")
+        lines += ["", "Reproduce: `twincell train --task T --mode pure --steps 300000 -o runs/T_pure`, then "
+                  "`twincell eval --task T --mode pure --policy runs/T_pure/policy.policy --episodes 50`.", ""]
     if curves:
         png = out.with_name("learning_curves.png")
         plot_learning_curves(curves, png)

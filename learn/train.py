@@ -131,10 +131,12 @@ def plot_learning_curves(curves: dict[str, list[dict]], path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for label, rows in curves.items():
+    colours = matplotlib.colormaps["tab20"].colors
+    for k, (label, rows) in enumerate(curves.items()):
         x = [r["cell_steps"] for r in rows]
-        axes[0].plot(x, [r["success_rate"] for r in rows], label=label)
-        axes[1].plot(x, [r["mean_return"] for r in rows], label=label)
+        style = {"label": label, "color": colours[k % len(colours)], "linestyle": "--" if "pure" in label else "-"}
+        axes[0].plot(x, [r["success_rate"] for r in rows], **style)
+        axes[1].plot(x, [r["mean_return"] for r in rows], **style)
     axes[0].set_ylabel("success rate (last 100 episodes)")
     axes[1].set_ylabel("mean episode return")
     for ax in axes:
