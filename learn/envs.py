@@ -9,7 +9,7 @@ step is a step of the cell. Success or collision terminates; 1,500 cell steps tr
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 
 import gymnasium as gym
 import numpy as np
@@ -19,7 +19,7 @@ from learn.reward import RewardConfig, StepEvents, reward_terms
 from planning.adaptive import Mode, choose_mode
 from twin.cell import Cell, CellConfig, CellState
 from twin.tasks import TASKS
-from twincell.errors import ConfigError, UnknownNameError
+from twincell.errors import ConfigError, UnknownNameError, check_keys
 
 __all__ = ["EnvConfig", "TwinCellEnv", "ENV_IDS", "register_envs", "TRAIN_SEED_LIMIT"]
 
@@ -64,16 +64,10 @@ class EnvConfig:
     @classmethod
     def from_dict(cls, data: dict) -> "EnvConfig":
         """Strict: an unknown key is an error; a nested ``reward`` dict is checked the same way."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(f"unknown env config keys {unknown}; valid keys: {sorted(known)}")
+        check_keys(cls, data, "env")
         data = dict(data)
         if isinstance(data.get("reward"), dict):
-            rknown = {f.name for f in fields(RewardConfig)}
-            bad = sorted(set(data["reward"]) - rknown)
-            if bad:
-                raise ConfigError(f"unknown reward config keys {bad}; valid keys: {sorted(rknown)}")
+            check_keys(RewardConfig, data["reward"], "reward")
             data["reward"] = RewardConfig(**data["reward"])
         return cls(**data)
 

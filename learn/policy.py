@@ -21,7 +21,8 @@ from torch import nn
 from learn.control import ACT_DIM, OBS_DIM
 from twincell.errors import TwincellError
 
-__all__ = ["POLICY_FORMAT", "PolicyError", "Actor", "save_actor", "load_policy", "warm_start", "file_sha256"]
+__all__ = ["POLICY_FORMAT", "PolicyError", "Actor", "save_actor", "write_policy", "load_policy", "warm_start",
+           "file_sha256"]
 
 POLICY_FORMAT = 1
 
@@ -66,12 +67,18 @@ def save_actor(sb3_policy, path: str | Path, meta: dict) -> Path:
     # The critic and the action noise travel too, so that training can resume from a policy file.
     critic = {f"extractor.{k}": v for k, v in sb3_policy.mlp_extractor.value_net.state_dict().items()}
     critic.update({f"head.{k}": v for k, v in sb3_policy.value_net.state_dict().items()})
+    return write_policy(path, header, {"actor": actor.state_dict(), "critic": critic,
+                                       "log_std": sb3_policy.log_std.detach().clone()})
+
+
+def write_policy(path: str | Path, header: dict, weights: dict) -> Path:
+    """Write a policy file: ``meta.json`` and ``weights.pt`` with fixed timestamps, so that the same
+    weights give the same file bytes (and checksum)."""
     buffer = io.BytesIO()
-    torch.save({"actor": actor.state_dict(), "critic": critic, "log_std": sb3_policy.log_std.detach().clone()}, buffer)
+    torch.save(weights, buffer)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
-        # Fixed timestamps: the same weights give the same file bytes (and checksum).
         zf.writestr(zipfile.ZipInfo("meta.json", (2026, 1, 1, 0, 0, 0)), json.dumps(header, indent=2, sort_keys=True))
         zf.writestr(zipfile.ZipInfo("weights.pt", (2026, 1, 1, 0, 0, 0)), buffer.getvalue())
     return path
@@ -95,6 +102,8 @@ class LoadedPolicy:
                               f"got {obs.shape}")
         with torch.no_grad():
             mean = self.actor(torch.from_numpy(obs)[None])[0].numpy().astype(float)
+        if self.meta.get("squash"):  # SAC's actions are tanh-squashed means
+            mean = np.tanh(mean)
         if rng is not None and "action_std" in self.meta:
             mean = mean + np.asarray(self.meta["action_std"]) * rng.normal(size=mean.shape)
         return np.clip(mean, -1.0, 1.0)

@@ -222,14 +222,11 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, command: 
 
 def _save_sac(model, path: Path, meta: dict) -> Path:
     """SAC's actor (latent_pi + mu) in the same file format as PPO's."""
-    import io
-    import zipfile
-
     import torch
     from torch import nn
 
     from learn.control import ACT_DIM, OBS_DIM
-    from learn.policy import POLICY_FORMAT, Actor
+    from learn.policy import POLICY_FORMAT, Actor, write_policy
 
     linears = [m for m in model.actor.latent_pi if isinstance(m, nn.Linear)]
     hidden = [m.out_features for m in linears]
@@ -240,9 +237,4 @@ def _save_sac(model, path: Path, meta: dict) -> Path:
         actor.mean.weight.copy_(model.actor.mu.weight), actor.mean.bias.copy_(model.actor.mu.bias)
     header = {"format": POLICY_FORMAT, "obs_dim": OBS_DIM, "act_dim": ACT_DIM, "hidden": hidden,
               "activation": "relu", "squash": True, **meta}
-    buffer = io.BytesIO()
-    torch.save(actor.state_dict(), buffer)
-    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
-        zf.writestr(zipfile.ZipInfo("meta.json", (2026, 1, 1, 0, 0, 0)), json.dumps(header, indent=2, sort_keys=True))
-        zf.writestr(zipfile.ZipInfo("weights.pt", (2026, 1, 1, 0, 0, 0)), buffer.getvalue())
-    return path
+    return write_policy(path, header, {"actor": actor.state_dict()})

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import os
 import tempfile
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +24,7 @@ from twin.build import Materials, add_box, matrix_pose, pose_matrix
 from twin.obstacle import MOTIONS, OBSTACLE_SHAPES, ObstacleMotion, obstacle_half_extents, sample_motion
 from twin.robot import FINGER_JOINTS, part_boxes, robot_urdf
 from twin.tasks import TASKS, Stage, TaskFixture, make_task, next_stage
-from twincell.errors import ConfigError, RenderingUnavailable, UnknownNameError
+from twincell.errors import ConfigError, RenderingUnavailable, UnknownNameError, check_keys
 
 __all__ = ["CellConfig", "CellState", "Cell", "Frame", "CAMERA_EYE", "CAMERA_TARGET", "ensure_vulkan_icd"]
 
@@ -77,10 +77,7 @@ class CellConfig:
     @classmethod
     def from_dict(cls, data: dict) -> "CellConfig":
         """Strict: an unknown key is an error, not ignored."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(f"unknown cell config keys {unknown}; valid keys: {sorted(known)}")
+        check_keys(cls, data, "cell")
         return cls(**data)
 
     @property

@@ -32,3 +32,13 @@ class DependencyNotInstalled(TwincellError, ImportError):
 
 class RenderingUnavailable(DependencyNotInstalled):
     """An image was asked for but no Vulkan device (GPU or lavapipe) is available."""
+
+
+def check_keys(cls, data: dict, what: str) -> None:
+    """Strict merging of a config dict into a dataclass: an unknown key is an error, not ignored."""
+    from dataclasses import fields
+
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"unknown {what} config keys {unknown}; valid keys: {sorted(known)}")

@@ -29,3 +29,15 @@ def test_same_seed_same_policy_and_the_run_folder_is_complete(tmp_path):
     c = train(TrainConfig(env=EnvConfig(task="button_press"), steps=12_000, seed=6, n_envs=16), tmp_path / "c",
               progress=False)
     assert not all(torch.equal(x, y) for x, y in zip(_weights(a["policy"]), _weights(c["policy"])))
+
+
+def test_sac_trains_and_its_policy_loads_squashed(tmp_path):
+    import numpy as np
+
+    from learn.policy import load_policy
+
+    summary = train(TrainConfig(env=EnvConfig(task="button_press"), algo="sac", steps=2_500, seed=0, n_envs=4),
+                    tmp_path / "sac", progress=False)
+    policy = load_policy(summary["policy"], "button_press")
+    action = policy.act(np.zeros(24, dtype=np.float32))
+    assert policy.meta["squash"] and np.all(np.abs(action) < 1.0)
