@@ -192,7 +192,7 @@ class KinematicCell:
         if len(idx) == 0:
             return
         q, ok = ik_nearest_batch(tcp_to_flange(tcp_goal[idx]), self.q[idx])
-        # Joint moves are not speed-limited here (the twin limits them; fine-tuning in the twin adapts).
+        # Joint moves are not speed-limited here: the twin limits them (learn.control.JointMotion).
         self.q[idx] = np.where(ok[:, None], np.clip(q, zu3.LOWER, zu3.UPPER), self.q[idx])
         self.open_cmd[idx] = gripper_open[idx]
         target_finger = np.where(gripper_open[idx], zu3.FINGER_TRAVEL, 0.0)
