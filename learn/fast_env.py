@@ -17,7 +17,7 @@ from learn.envs import TRAIN_SEED_LIMIT, EnvConfig
 from learn.kinematic_cell import BatchState, KinematicCell
 from learn.reward import StepEvents, reward_terms
 
-__all__ = ["FastVecEnv"]
+__all__ = ["FastVecEnv", "ShardedVecEnv"]
 
 
 class FastVecEnv(VecEnv):
@@ -138,6 +138,82 @@ class FastVecEnv(VecEnv):
 
     def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
         raise AttributeError(f"FastVecEnv has no per-environment method {method_name!r}")
+
+    def env_is_wrapped(self, wrapper_class, indices=None):
+        return [False] * len(self._get_indices(indices))
+
+
+def _shard_worker(remote, config_dict: dict, num_envs: int, seed: int) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    env = FastVecEnv(EnvConfig.from_dict(config_dict), num_envs, seed=seed)
+    while True:
+        cmd, data = remote.recv()
+        if cmd == "reset":
+            remote.send(env.reset())
+        elif cmd == "step":
+            env.step_async(data)
+            remote.send(env.step_wait())
+        else:
+            remote.close()
+            return
+
+
+class ShardedVecEnv(VecEnv):
+    """Several ``FastVecEnv`` shards in worker processes behind one VecEnv, so that training steps the
+    kinematic cells on every core. Shard k is seeded ``seed + 1000 k``."""
+
+    def __init__(self, config: EnvConfig, num_envs: int = 64, shards: int = 2, seed: int = 0) -> None:
+        import multiprocessing as mp
+
+        if num_envs % shards:
+            raise ValueError(f"num_envs ({num_envs}) must be a multiple of shards ({shards})")
+        self.config, self.render_mode, self._per = config, None, num_envs // shards
+        ctx = mp.get_context("forkserver")
+        self._remotes, self._procs = [], []
+        for k in range(shards):
+            local, remote = ctx.Pipe()
+            proc = ctx.Process(target=_shard_worker, args=(remote, config.to_dict(), self._per, seed + 1000 * k),
+                               daemon=True)
+            proc.start()
+            remote.close()
+            self._remotes.append(local)
+            self._procs.append(proc)
+        super().__init__(num_envs, spaces.Box(-5.0, 5.0, (OBS_DIM,), np.float32),
+                         spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32))
+
+    def reset(self):
+        for r in self._remotes:
+            r.send(("reset", None))
+        self._reset_seeds()
+        return np.concatenate([r.recv() for r in self._remotes])
+
+    def step_async(self, actions: np.ndarray) -> None:
+        for k, r in enumerate(self._remotes):
+            r.send(("step", np.asarray(actions)[k * self._per:(k + 1) * self._per]))
+
+    def step_wait(self):
+        results = [r.recv() for r in self._remotes]
+        obs, rewards, dones, infos = zip(*results)
+        return np.concatenate(obs), np.concatenate(rewards), np.concatenate(dones), [i for part in infos for i in part]
+
+    def close(self) -> None:
+        for r, p in zip(self._remotes, self._procs):
+            try:
+                r.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+            p.join(timeout=5)
+
+    def get_attr(self, attr_name, indices=None):
+        return [getattr(self, attr_name)] * len(self._get_indices(indices))
+
+    def set_attr(self, attr_name, value, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+        raise AttributeError(f"ShardedVecEnv has no per-environment method {method_name!r}")
 
     def env_is_wrapped(self, wrapper_class, indices=None):
         return [False] * len(self._get_indices(indices))

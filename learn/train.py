@@ -36,6 +36,7 @@ class TrainConfig:
     checkpoint_every: int = 200_000
     net_arch: tuple[int, ...] = (64, 64)
     init: str | None = None  # a policy file to start from (PPO): actor, critic and action noise
+    shards: int = 1  # kinematic backend: processes the cells are split over (2 uses both cores)
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -163,9 +164,10 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, command: 
     torch.manual_seed(config.seed)
     torch.set_num_threads(1)
     if config.backend == "kinematic":
-        from learn.fast_env import FastVecEnv
+        from learn.fast_env import FastVecEnv, ShardedVecEnv
 
-        vec = FastVecEnv(config.env, config.n_envs, seed=config.seed)
+        vec = (ShardedVecEnv(config.env, config.n_envs, config.shards, seed=config.seed) if config.shards > 1
+               else FastVecEnv(config.env, config.n_envs, seed=config.seed))
     else:
         env_fns = [_make_env(config.env, rank, config.seed) for rank in range(config.n_envs)]
         vec = SubprocVecEnv(env_fns) if config.n_envs > 1 else DummyVecEnv(env_fns)

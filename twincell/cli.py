@@ -95,7 +95,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     config = TrainConfig(env=_env_config(args, args.task), algo=args.algo, steps=args.steps, seed=args.seed,
                          backend=args.backend, n_envs=args.n_envs if args.n_envs else (64 if args.backend == "kinematic" else 2),
-                         init=args.init)
+                         init=args.init, shards=args.shards)
     summary = train(config, args.output, progress=not args.json, command="twincell " + " ".join(sys.argv[1:]))
     if args.json:
         print(json.dumps(summary))
@@ -159,6 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=("kinematic", "twin"), default="kinematic",
                    help="kinematic: the vectorised state-based cell (fast); twin: the SAPIEN cell, one process per env")
     p.add_argument("--n-envs", type=int, default=0, help="parallel environments (default 64 kinematic, 2 twin)")
+    p.add_argument("--shards", type=int, default=1,
+                   help="kinematic backend: split the cells over this many processes (2 uses both cores)")
     p.add_argument("--init", help="policy file to start from (e.g. a kinematic pre-training, fine-tuned in the twin)")
     p.add_argument("-o", "--output", required=True, help="run folder")
     p.add_argument("--json", action="store_true")

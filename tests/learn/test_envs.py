@@ -126,3 +126,17 @@ def test_joint_motion_limits_speed_and_carries_a_long_move_through():
     near_table = JointMotion()
     near_table.command(goal, q0, tcp_z=0.05)
     assert near_table.pending is None  # never carried blind among the objects
+
+
+def test_sharded_env_splits_the_cells_over_processes():
+    from learn.fast_env import ShardedVecEnv
+
+    env = ShardedVecEnv(EnvConfig(task="button_press"), num_envs=8, shards=2, seed=0)
+    try:
+        obs = env.reset()
+        assert obs.shape == (8, OBS_DIM)
+        obs, reward, done, infos = env.step(np.zeros((8, 7)))
+        assert obs.shape == (8, OBS_DIM) and reward.shape == (8,) and len(infos) == 8
+        assert not np.allclose(obs[:4], obs[4:])  # the two shards run different episodes
+    finally:
+        env.close()
