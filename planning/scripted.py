@@ -142,8 +142,12 @@ _GRASP_TASKS = ("pick_place", "drawer_open", "light_switch")
 def resync(task: str, state: ScriptState, stage: int, obs: PlannerObservation) -> ScriptState:
     """Bring the script in line with the cell's stage after another controller (the RL policy) moved
     the arm: a target grabbed meanwhile skips to the Executing phases; a target let go (or, for a
-    grab task, never grabbed) sends the script back to its first phase from where the target is now."""
+    grab task, never grabbed) sends the script back to its first phase from where the target is now. A
+    script that has run out while the task is still unfinished (the target knocked off course) starts
+    again from where the target is now."""
     execute = EXECUTE_PHASE[task]
+    if state.phase >= len(SCRIPTS[task]):
+        return ScriptState(phase=0, anchor=obs.grasp_pose.copy())
     if stage == 3 and state.phase < execute:
         return ScriptState(phase=execute, anchor=state.anchor)
     if stage < 3 and state.phase >= execute and task in _GRASP_TASKS:
