@@ -20,7 +20,24 @@ from learn.reward import StepEvents, reward_terms
 __all__ = ["FastVecEnv", "ShardedVecEnv"]
 
 
-class FastVecEnv(VecEnv):
+class _WholeVecEnv(VecEnv):
+    """A VecEnv with no sub-environment objects: attributes belong to the whole, and there are no
+    per-environment methods or wrappers."""
+
+    def get_attr(self, attr_name, indices=None):
+        return [getattr(self, attr_name)] * len(self._get_indices(indices))
+
+    def set_attr(self, attr_name, value, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+        raise AttributeError(f"{type(self).__name__} has no per-environment method {method_name!r}")
+
+    def env_is_wrapped(self, wrapper_class, indices=None):
+        return [False] * len(self._get_indices(indices))
+
+
+class FastVecEnv(_WholeVecEnv):
     """``num_envs`` kinematic cells; each agent step runs the policy's cell step and then the geometry
     planner's steps until D_ro ≤ D_T again (adaptive mode), counting every cell step."""
 
@@ -130,18 +147,6 @@ class FastVecEnv(VecEnv):
     def close(self) -> None:
         pass
 
-    def get_attr(self, attr_name, indices=None):
-        return [getattr(self, attr_name)] * len(self._get_indices(indices))
-
-    def set_attr(self, attr_name, value, indices=None) -> None:
-        setattr(self, attr_name, value)
-
-    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
-        raise AttributeError(f"FastVecEnv has no per-environment method {method_name!r}")
-
-    def env_is_wrapped(self, wrapper_class, indices=None):
-        return [False] * len(self._get_indices(indices))
-
 
 def _shard_worker(remote, config_dict: dict, num_envs: int, seed: int) -> None:
     import torch
@@ -160,7 +165,7 @@ def _shard_worker(remote, config_dict: dict, num_envs: int, seed: int) -> None:
             return
 
 
-class ShardedVecEnv(VecEnv):
+class ShardedVecEnv(_WholeVecEnv):
     """Several ``FastVecEnv`` shards in worker processes behind one VecEnv, so that training steps the
     kinematic cells on every core. Shard k is seeded ``seed + 1000 k``."""
 
@@ -205,15 +210,3 @@ class ShardedVecEnv(VecEnv):
             except (BrokenPipeError, OSError):
                 pass
             p.join(timeout=5)
-
-    def get_attr(self, attr_name, indices=None):
-        return [getattr(self, attr_name)] * len(self._get_indices(indices))
-
-    def set_attr(self, attr_name, value, indices=None) -> None:
-        setattr(self, attr_name, value)
-
-    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
-        raise AttributeError(f"ShardedVecEnv has no per-environment method {method_name!r}")
-
-    def env_is_wrapped(self, wrapper_class, indices=None):
-        return [False] * len(self._get_indices(indices))
