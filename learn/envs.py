@@ -140,9 +140,7 @@ class TwinCellEnv(gym.Env):
             self._geometry = GeometryController(self.config.task, self.config.d_s)
             self._joints = JointMotion()
             self._cell_steps = self._geometry_steps = self._ik_failures = 0
-            self._return = 0.0
-            r, terminated, truncated = self._geometry_until_rl()
-            self._return += r
+            _, terminated, truncated = self._geometry_until_rl()
             if not (terminated or truncated) or "cell_seed" in options:
                 break
             self.skipped_episodes += 1  # nothing for the policy to learn: draw another episode
@@ -159,7 +157,6 @@ class TwinCellEnv(gym.Env):
         if not (terminated or truncated):
             r, terminated, truncated = self._geometry_until_rl()
             reward += r
-        self._return += reward
         info = self._info(Mode.RL)
         info["step_cell_steps"] = self._cell_steps - before
         return observation(self._state), float(reward), terminated, truncated, info

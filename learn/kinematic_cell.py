@@ -18,7 +18,7 @@ import numpy as np
 from planning import zu3
 from planning.kinematics import fk_frames, ik_nearest_batch, tcp_to_flange
 from twin import distance
-from twin.obstacle import OBSTACLE_SHAPES, RAIL, SPEED_RANGE, rail_position
+from twin.obstacle import OBSTACLE_SHAPES, rail_position, sample_motion
 from twin.robot import FINGER_BASE_Z, part_boxes
 from twin.tasks import (BICYL_HALF_HEIGHT, CUBE_HALF, FINGERTIP_BELOW_TCP, TARGET_REGION, ButtonPress, CubePush,
                         DrawerOpen, LightSwitch, Stage, next_stage)
@@ -28,7 +28,6 @@ __all__ = ["KinematicCell", "BatchState"]
 _DT = 0.05
 _FINGER_SPEED = 0.008  # m per control step, about the twin's finger drive
 _GRASP_TOLERANCE = 0.004
-_AXES = {"1d": ("y",), "2d": ("x", "y"), "3d": ("x", "y", "z")}
 
 
 def _down_poses(position: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -144,19 +143,9 @@ class KinematicCell:
             self.goal[i] = self._behind(np.array([[xy[0] - CubePush.PUSH, xy[1], CubePush.HALF]]))[0]
 
     def _sample_motion(self, i: int, rng: np.random.Generator) -> None:
-        axes = _AXES[self.motion]
-        for k, name in enumerate("xyz"):
-            fixed, lo, hi = RAIL[name]
-            if name in axes:
-                self.low[i, k], self.high[i, k], self.start[i, k] = lo, hi, rng.uniform(lo, hi)
-            else:
-                self.low[i, k] = self.high[i, k] = self.start[i, k] = fixed
-        direction = rng.normal(size=len(axes))
-        direction /= np.linalg.norm(direction)
-        speed = rng.uniform(*SPEED_RANGE)
-        self.vel[i] = 0.0
-        for name, d in zip(axes, direction):
-            self.vel[i, "xyz".index(name)] = speed * d
+        """The twin's own draw (``twin.obstacle.sample_motion``), so a seed gives both cells one world."""
+        m = sample_motion(self.motion, rng)
+        self.start[i], self.vel[i], self.low[i], self.high[i] = m.start, m.velocity, m.low, m.high
 
     # -- geometry of the fixtures -------------------------------------------------------------
     @staticmethod
