@@ -182,6 +182,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_perceive_parser(sub)
 
+    from learn.tune_cli import add_tune_parser
+
+    add_tune_parser(sub)
+
     p = sub.add_parser("urdf", help="write the generated JAKA Zu3 + gripper URDF for viewers")
     p.add_argument("-o", "--output", default="jaka_zu3.urdf")
     p.set_defaults(func=cmd_urdf)
