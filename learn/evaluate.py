@@ -114,4 +114,4 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
                                          success=bool(s.success[i]), collision=bool(s.collided[i] and not s.success[i]),
                                          overtime=bool(not (s.success[i] or s.collided[i])))
         done |= finished
-    return {"task": config.task, **summarize(outcomes)}
+    return {"task": config.task, **summarize(outcomes), "cell_steps": int(sum(o.steps for o in outcomes))}
