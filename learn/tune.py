@@ -43,7 +43,7 @@ from twincell.errors import ConfigError, TwincellError, UnknownNameError, check_
 __all__ = [
     "PARAMS", "TUNE_FORMAT", "SearchSpace", "Weights", "TuneConfig", "TrialSpec", "StudyMismatch",
     "y_bo", "mean_metrics", "initial_design", "converged", "promote", "derived_seed", "within_of_best",
-    "DeterministicGPSampler", "train_and_evaluate", "open_study", "tune", "study_summary", "replay_trial",
+    "DeterministicGPSampler", "distributions", "train_and_evaluate", "open_study", "tune", "study_summary", "replay_trial",
 ]
 
 TUNE_FORMAT = 1  # version of the study record kept in the journal's study attributes
@@ -265,51 +265,11 @@ def within_of_best(values: Sequence[float], best: float, fraction: float = 0.05)
 
 
 # -- the sampler --------------------------------------------------------------------------------
-def _iteration_of(study, trial) -> int:
-    """Trials before this one that were not interrupted: the iteration this trial runs."""
-    return sum(1 for t in study.get_trials(deepcopy=False)
-               if t.number < trial.number and not t.user_attrs.get("interrupted"))
-
-
-def _make_sampler_class():
-    from optuna.samplers import GPSampler
-
-    class _DeterministicGPSampler(GPSampler):
-        """GPSampler (log-EI) whose proposal depends only on (seed, iteration, finished trials)."""
-
-        def __init__(self, seed: int, n_startup_trials: int) -> None:
-            super().__init__(seed=seed, n_startup_trials=n_startup_trials)
-            for attr in ("_rng", "_gprs_cache_list", "_independent_sampler"):
-                if not hasattr(self, attr):
-                    import optuna
-
-                    raise TwincellError(f"optuna {optuna.__version__}'s GPSampler has no {attr}; the deterministic "
-                                        "tuner was written against optuna 5.1: pip install 'optuna==5.1.*'")
-            self._base_seed = seed
-
-        def _reset(self, study, trial, *salt: int) -> None:
-            k = _iteration_of(study, trial)
-            self._rng.rng.seed(derived_seed(self._base_seed, k, *salt))
-            self._gprs_cache_list = None  # fit the kernel from its default start, not from the last fit
-            self._constraints_gprs_cache_list = None
-            independent = getattr(self._independent_sampler, "_rng", None)
-            if independent is not None:
-                independent.rng.seed(derived_seed(self._base_seed, k, 1, *salt))
-
-        def sample_relative(self, study, trial, search_space):
-            self._reset(study, trial)
-            return super().sample_relative(study, trial, search_space)
-
-        def sample_independent(self, study, trial, param_name, param_distribution):
-            self._reset(study, trial, PARAMS.index(param_name) + 2 if param_name in PARAMS else 99)
-            return super().sample_independent(study, trial, param_name, param_distribution)
-
-    return _DeterministicGPSampler
-
-
 def DeterministicGPSampler(seed: int, n_startup_trials: int = 7):
     """Optuna's GPSampler, reseeded from (seed, iteration) before each proposal, no kernel cache."""
-    return _make_sampler_class()(seed, n_startup_trials)
+    from learn.tune_sampler import DeterministicGPSampler as cls
+
+    return cls(seed, n_startup_trials)
 
 
 def distributions(space: SearchSpace) -> dict:

@@ -1,17 +1,134 @@
-"""``twincell tune``: placeholder until the BO tuner lands (issue 7)."""
+"""``twincell tune``: Bayesian optimisation of D_T, D_F and D_S (paper §3.5, §4.2.1).
+
+Examples::
+
+    twincell tune --tasks all --trials 20 --steps-per-trial 300000 --storage runs/tune.journal
+    twincell tune --tasks all --steps-per-trial 150000 --short-steps 40000 --json     # multi-fidelity
+    twincell tune --tasks pick_place cube_push --range D_T=0.2:0.4 --weights -1 0.5 5
+    twincell tune --storage runs/tune.journal                 # killed? the same command resumes it
+    twincell tune --replay runs/tune.journal --trial 9 --json  # re-train, re-evaluate, compare
+    twincell tune --report runs/tune_report --storage runs/tune.journal --trials 0    # plots only
+    twincell tune --ray 127.0.0.1:6379 --cpus-per-trial 1 --storage runs/tune_ray.journal
+
+The study lives in an append-only Optuna journal file (``--storage``); running the same command again
+resumes it, and a file that holds a study with other options is refused. ``--json`` prints
+``{"trials": [{"number", "params": {"D_T", "D_F", "D_S"}, "value", "metrics", ...}, ...], "best": {...}}``.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+
+TASK_NAMES = ("pick_place", "drawer_open", "light_switch", "button_press", "cube_push")
+
+
+def _config(args: argparse.Namespace):
+    from learn.tune import SearchSpace, TuneConfig, Weights
+    from twincell.errors import ConfigError, UnknownNameError
+
+    tasks = list(TASK_NAMES) if args.tasks == ["all"] else args.tasks
+    for t in tasks:
+        if t not in TASK_NAMES:
+            raise UnknownNameError("task", t, (*TASK_NAMES, "all"))
+    if args.trials < 1:
+        raise ConfigError(f"--trials must be at least 1, got {args.trials}")
+    return TuneConfig(tasks=tuple(tasks), space=SearchSpace.parse(args.range or []),
+                      weights=Weights.parse(args.weights) if args.weights else Weights(), trials=args.trials,
+                      steps=args.steps_per_trial, short_steps=args.short_steps, eta=args.eta, episodes=args.episodes,
+                      seed=args.seed, obstacle=args.obstacle, motion=args.motion)
+
+
+def _print_record(record: dict) -> None:
+    if "error" in record:
+        print(f"iteration {record['iteration']:>3}  failed: {record['error']}", flush=True)
+        return
+    p, m = record["params"], record["metrics"]
+    print(f"iteration {record['iteration']:>3}  D_T {p['D_T']:.3f}  D_F {p['D_F']:.3f}  D_S {p['D_S']:.4f}  "
+          f"{record['fidelity']:<5}  success {m['success_rate']:6.1%}  overtime {m['overtime_rate']:5.1%}  "
+          f"collision {m['collision_rate']:5.1%}  Y_BO {record['value']:+.4f}", flush=True)
+
+
+def _print_summary(summary: dict) -> None:
+    best = summary["best"]
+    print(f"{summary['evaluations']} evaluations, converged: {summary['converged']}, "
+          f"{summary['train_steps']:,} training cell steps")
+    if best:
+        p, m = best["params"], best["metrics"]
+        print(f"best: iteration {best['number']}  D_T {p['D_T']:.3f} m  D_F {p['D_F']:.3f} m  D_S {p['D_S']:.4f}  "
+              f"success {m['success_rate']:.1%}  overtime {m['overtime_rate']:.1%}  collision "
+              f"{m['collision_rate']:.1%}  Y_BO {best['value']:+.4f}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from learn.tune import replay_trial, tune
+    from twincell.errors import ConfigError
+
+    if args.replay:
+        if args.trial is None:
+            raise ConfigError("--replay STUDY needs --trial K (the iteration to re-run)")
+        result = replay_trial(args.replay, args.trial)
+        if args.json:
+            print(json.dumps(result))
+        else:
+            verdict = "matches the log" if result["match"] else f"differs: {result['differences']}"
+            print(f"iteration {args.trial}: logged Y_BO {result['logged_value']:+.6f}, replayed "
+                  f"{result['replayed_value']:+.6f}; {verdict}")
+        return 0 if result["match"] else 1
+    if args.trial is not None:
+        raise ConfigError("--trial K goes with --replay STUDY")
+    config = _config(args)
+    progress = None if args.json else _print_record
+    if args.ray:
+        from learn.tune_ray import tune_ray
+
+        summary = tune_ray(config, args.ray, args.storage, cpus_per_trial=args.cpus_per_trial)
+    else:
+        summary = tune(config, args.storage, progress=progress)
+    if args.report:
+        from learn.tune_report import write_report
+
+        write_report(summary, args.report)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        _print_summary(summary)
+    return 0
 
 
 def add_tune_parser(sub: argparse._SubParsersAction) -> None:
     """Register the ``tune`` verb."""
-    p = sub.add_parser("tune", help="tune D_T, D_F, D_S by Bayesian optimisation (not built yet)")
-
-    def run(args: argparse.Namespace) -> int:
-        from twincell.errors import TwincellError
-
-        raise TwincellError("tune is not built yet")
-
+    p = sub.add_parser("tune", help="tune D_T, D_F, D_S by Bayesian optimisation (GP + log-EI)",
+                       description=__doc__.split("\n")[0], epilog=__doc__.split("Examples::")[1],
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", nargs="+", default=["all"], metavar="TASK",
+                   help=f"'all' or some of {', '.join(TASK_NAMES)} (Y_BO is averaged over them)")
+    p.add_argument("--trials", type=int, default=20, help="at most this many iterations (default 20)")
+    p.add_argument("--steps-per-trial", type=int, default=300_000,
+                   help="cell steps of training per task of a fully trained trial (default 300,000)")
+    p.add_argument("--short-steps", type=int, default=None,
+                   help="multi-fidelity: train every trial this long first; only promising ones go on")
+    p.add_argument("--eta", type=int, default=3, help="successive halving: promote the best 1/eta (default 3)")
+    p.add_argument("--episodes", type=int, default=200, help="evaluation episodes per task (default 200)")
+    p.add_argument("--seed", type=int, default=0, help="study seed: initial design, proposals, training seeds")
+    p.add_argument("--storage", default="runs/tune.journal", help="the study's journal file (resumed if it exists)")
+    p.add_argument("--range", action="append", metavar="NAME=LOW:HIGH",
+                   help="override a search range, e.g. D_T=0.1:0.4 (repeatable)")
+    p.add_argument("--weights", nargs=3, metavar=("W_SUCCESS", "W_OVERTIME", "W_COLLIDE"),
+                   help="ω of Y_BO (default -1 0.5 5)")
+    p.add_argument("--obstacle", choices=("plate", "plate-large", "bar"), default="plate")
+    p.add_argument("--motion", choices=("1d", "2d", "3d"), default="1d")
+    p.add_argument("--ray", metavar="ADDRESS", help="run trials in parallel on the Ray cluster at ADDRESS")
+    p.add_argument("--cpus-per-trial", type=float, default=1, help="CPUs each Ray trial declares (default 1)")
+    p.add_argument("--replay", metavar="STUDY", help="re-run one logged iteration of STUDY (with --trial)")
+    p.add_argument("--trial", type=int, help="the iteration to re-run with --replay")
+    p.add_argument("--report", metavar="DIR", help="write the Fig. 8 plots and summary.md here")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
+
+
+if __name__ == "__main__":  # pragma: no cover - `twincell tune` is the entry point
+    from twincell.cli import main
+
+    sys.exit(main(["tune", *sys.argv[1:]]))
