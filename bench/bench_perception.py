@@ -1,9 +1,16 @@
 """Benchmark perception: frames per second of ``perceive`` on 640x480 noisy frames of every task with the
-obstacle in view (rendering is done first and not timed).
+obstacle in view (rendering is done first and not timed), and where the time goes, stage by stage.
 
 Usage: ``python bench/bench_perception.py [--json] [--frames N] [--repeat R] [--motion 1d|2d|3d]`` with the
 project root importable (installed editable, or ``PYTHONPATH=.``). Needs a Vulkan device (lavapipe is
-enough) to render the frames. The target is 12 fps for the whole perception of one frame (goal 30).
+enough) to render the frames. The target is 12 fps for the whole perception of one frame (goal 30); the
+live path's latency goal (issue 5) wants it well under 20 ms.
+
+Stages (each frame's time is split by timing the core's stage functions; ``other`` is the rest):
+``mask`` (world heights, workspace, robot exclusion, colour classes, depth edges: ``core._masks``),
+``cloud`` (each mask's Open3D cloud, voxel-thinned: ``core._cloud``), ``registration`` (global search,
+Open3D ICP, outline refinement and the plate fits), ``labels`` (the top-10 view scores per model).
+The per-frame figures are medians over the frames; ``fps`` is frames over total time.
 """
 
 from __future__ import annotations
@@ -12,10 +19,12 @@ import argparse
 import json
 import sys
 import time
+from collections import defaultdict
 
 import numpy as np
 
 try:
+    import capture.perception.core as core
     from capture.perception import DepthNoise, PerceptionConfig, SapienCameraSource, perceive
     from capture.perception.evaluate import robot_boxes
     from twin.cell import Cell, CellConfig
@@ -24,6 +33,9 @@ except ImportError as exc:  # pragma: no cover - only when run from the wrong pl
 
 TASKS = ("pick_place", "drawer_open", "light_switch", "button_press", "cube_push")
 TARGET_FPS, GOAL_FPS = 12.0, 30.0
+STAGES = {"mask": ("_masks",), "cloud": ("_cloud",),
+          "registration": ("fit_model", "fit_plate", "plate_view", "_outline", "_mount_levers"),
+          "labels": ("label_score",)}
 
 
 def _frames(task: str, n: int, motion: str, seed: int):
@@ -38,6 +50,60 @@ def _frames(task: str, n: int, motion: str, seed: int):
     return out
 
 
+class _StageClock:
+    """Wraps the core's stage functions with timers (the core itself has no clock)."""
+
+    def __init__(self) -> None:
+        self.spent: dict[str, float] = defaultdict(float)
+        self._saved = {}
+        for stage, names in STAGES.items():
+            for name in names:
+                self._saved[name] = getattr(core, name)
+                setattr(core, name, self._timed(stage, self._saved[name]))
+
+    def _timed(self, stage, fn):
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.spent[stage] += time.perf_counter() - t0
+        return timed
+
+    def take(self) -> dict[str, float]:
+        out, self.spent = dict(self.spent), defaultdict(float)
+        return out
+
+    def close(self) -> None:
+        for name, fn in self._saved.items():
+            setattr(core, name, fn)
+
+
+def measure(frames, config: PerceptionConfig, repeat: int) -> dict:
+    """Time ``perceive`` on the frames (after one warm-up call); per-stage medians in ms."""
+    perceive(frames[0][0], config, exclude_boxes=frames[0][1])  # warm-up (ray cache, model clouds)
+    clock = _StageClock()
+    try:
+        times, stages = [], defaultdict(list)
+        for _ in range(repeat):
+            for frame, boxes in frames:
+                clock.take()
+                t0 = time.perf_counter()
+                perceive(frame, config, exclude_boxes=boxes)
+                dt = time.perf_counter() - t0
+                spent = clock.take()
+                times.append(dt)
+                for stage in STAGES:
+                    stages[stage].append(spent.get(stage, 0.0))
+                stages["other"].append(dt - sum(spent.values()))
+    finally:
+        clock.close()
+    t = np.asarray(times)
+    return {"fps": float(1.0 / t.mean()), "ms_median": float(np.median(t) * 1e3),
+            "ms_p95": float(np.percentile(t, 95) * 1e3), "ms_max": float(t.max() * 1e3),
+            "stages_ms": {k: float(np.median(v) * 1e3) for k, v in stages.items()}}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=10, help="frames rendered per task (default 10)")
@@ -49,30 +115,26 @@ def main(argv=None) -> int:
     if args.frames < 1 or args.repeat < 1:
         ap.error("--frames and --repeat must be at least 1")
     config = PerceptionConfig()
-    rows = {}
-    for task in TASKS:
-        frames = _frames(task, args.frames, args.motion, args.seed)
-        perceive(frames[0][0], config, exclude_boxes=frames[0][1])  # warm-up (ray cache)
-        times = []
-        for _ in range(args.repeat):
-            for frame, boxes in frames:
-                t0 = time.perf_counter()
-                perceive(frame, config, exclude_boxes=boxes)
-                times.append(time.perf_counter() - t0)
-        t = np.asarray(times)
-        rows[task] = {"fps": float(1.0 / t.mean()), "ms_median": float(np.median(t) * 1e3),
-                      "ms_p95": float(np.percentile(t, 95) * 1e3)}
+    rows = {task: measure(_frames(task, args.frames, args.motion, args.seed), config, args.repeat) for task in TASKS}
     all_fps = float(len(TASKS) / sum(1.0 / r["fps"] for r in rows.values()))
-    report = {"fps": all_fps, "target_fps": TARGET_FPS, "goal_fps": GOAL_FPS, "tasks": rows,
-              "width": 640, "height": 480}
+    all_ms = {k: float(np.mean([r["stages_ms"][k] for r in rows.values()])) for k in (*STAGES, "other")}
+    report = {"fps": all_fps, "target_fps": TARGET_FPS, "goal_fps": GOAL_FPS, "tasks": rows, "stages_ms": all_ms,
+              "width": 640, "height": 480, "motion": args.motion}
     if args.json:
         print(json.dumps(report))
     else:
-        print(f"perception on 640x480 noisy frames, {args.frames} frames x {args.repeat} per task (rendering not timed)")
+        print(f"perception on 640x480 noisy frames, {args.frames} frames x {args.repeat} per task, {args.motion} motion "
+              "(rendering not timed)")
+        head = "  ".join(f"{k:>6}" for k in (*STAGES, "other"))
+        print(f"  {'task':<14}{'fps':>7}  {'median':>7} {'p95':>7} {'max':>7} ms   stage medians (ms): {head}")
         for task, r in rows.items():
-            print(f"  {task:<14}{r['fps']:>7.1f} fps   median {r['ms_median']:.1f} ms   p95 {r['ms_p95']:.1f} ms")
+            st = "  ".join(f"{r['stages_ms'][k]:>6.1f}" for k in (*STAGES, "other"))
+            print(f"  {task:<14}{r['fps']:>7.1f}  {r['ms_median']:>7.1f} {r['ms_p95']:>7.1f} {r['ms_max']:>7.1f}"
+                  f"                         {st}")
         verdict = "meets" if all_fps >= TARGET_FPS else "misses"
-        print(f"  all tasks     {all_fps:>7.1f} fps   ({verdict} the {TARGET_FPS:.0f} fps target; goal {GOAL_FPS:.0f})")
+        st = "  ".join(f"{all_ms[k]:>6.1f}" for k in (*STAGES, "other"))
+        print(f"  {'all tasks':<14}{all_fps:>7.1f}  ({verdict} the {TARGET_FPS:.0f} fps target; goal {GOAL_FPS:.0f})"
+              f"                 {st}")
     return 0
 
 

@@ -18,7 +18,8 @@ import cv2
 import numpy as np
 
 from capture.perception.camera import CameraFrame
-from capture.perception.fit import Views, fit_model, fit_plate, label_score, model_sdf, refine, view_scores
+from capture.perception.fit import (Views, fit_model, fit_plate, label_score, model_sdf, plate_view, point_cloud, refine,
+                                    view_scores)
 from capture.perception.models import MODELS, ObjectModel
 from twincell.errors import ConfigError
 
@@ -35,7 +36,8 @@ class PerceptionConfig:
     ``workspace``: (xmin, xmax, ymin, ymax, zmax) of the world box that is searched; ``table_clearance``:
     height above z=0 below which a point is table; ``depth_edge``: a depth jump (m) between neighbouring
     pixels that separates masks; ``min_pixels``/``min_unknown_pixels``: smallest mask fitted / reported as
-    unknown; ``max_points``: points per mask used by the fit; ``n_yaw``: yaw hypotheses of the global
+    unknown; ``voxel``: grid (m) on which a mask's cloud is thinned (0: not thinned); ``max_points``: at
+    most this many points per mask are used by the fit; ``n_yaw``: yaw hypotheses of the global
     search per symmetry period; ``top_k``: view scores averaged for the label; ``min_score``: a mask whose
     best label score is lower is an unknown object; ``sigma0``/``sigma2``: the depth noise the tolerances
     assume; ``silhouette``/``max_outline``: refine targets on their outline rays (how many per side)."""
@@ -49,6 +51,7 @@ class PerceptionConfig:
     min_pixels: int = 40
     min_unknown_pixels: int = 150
     max_points: int = 800
+    voxel: float = 0.002
     n_yaw: int = 12
     top_k: int = 10
     min_score: float = 0.7
@@ -72,8 +75,8 @@ class PerceptionConfig:
             raise ConfigError(f"min_score must lie in (0, 1), got {self.min_score}")
         if self.top_k < 1 or self.n_yaw < 1 or self.min_pixels < 1 or self.max_points < 20 or self.max_outline < 5:
             raise ConfigError("top_k, n_yaw and min_pixels must be >= 1, max_points >= 20 and max_outline >= 5")
-        if self.table_clearance <= 0 or self.depth_edge <= 0 or self.sigma0 < 0 or self.sigma2 < 0:
-            raise ConfigError("table_clearance and depth_edge must be > 0, sigma0 and sigma2 >= 0")
+        if self.table_clearance <= 0 or self.depth_edge <= 0 or self.sigma0 < 0 or self.sigma2 < 0 or self.voxel < 0:
+            raise ConfigError("table_clearance and depth_edge must be > 0, sigma0, sigma2 and voxel >= 0")
 
 
 @dataclass(frozen=True)
@@ -160,25 +163,12 @@ def _check(frame: CameraFrame, config: PerceptionConfig) -> str | None:
     return None
 
 
-def _boxes_mask(points: np.ndarray, boxes) -> np.ndarray:
-    """Points (M,3) inside any of the (pose 4x4, half extents 3) boxes (an axis-aligned pre-test first)."""
-    inside = np.zeros(len(points), bool)
-    for pose, half in boxes:
-        pose, half = np.asarray(pose, float), np.asarray(half, float)
-        reach = np.abs(pose[:3, :3]) @ half  # half extents of the box's world-aligned bounds
-        near = np.all(np.abs(points - pose[:3, 3]) <= reach, axis=1)
-        idx = np.nonzero(near)[0]
-        if len(idx):
-            q = (points[idx] - pose[:3, 3]) @ pose[:3, :3]
-            inside[idx[np.all(np.abs(q) <= half, axis=1)]] = True
-    return inside
-
-
-_RAY_CACHE: dict[bytes, np.ndarray] = {}
+_RAY_CACHE: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
 
 
 def _world_rays(k: np.ndarray, pose: np.ndarray, hgt: int, wid: int) -> np.ndarray:
-    """(H,W,3) float32 world directions of the pixels' rays, scaled so that depth times ray is the offset."""
+    """(H,W,3) float32 world directions of the pixels' rays, scaled so that depth times ray is the offset.
+    Cached per camera (a small, bounded cache of derived constants: the result does not depend on it)."""
     key = k.tobytes() + pose[:3, :3].tobytes() + bytes([hgt % 256, hgt // 256, wid % 256, wid // 256])
     rays = _RAY_CACHE.get(key)
     if rays is None:
@@ -187,8 +177,126 @@ def _world_rays(k: np.ndarray, pose: np.ndarray, hgt: int, wid: int) -> np.ndarr
         rays = (cam @ pose[:3, :3].T).astype(np.float32)
         if len(_RAY_CACHE) > 8:
             _RAY_CACHE.clear()
-        _RAY_CACHE[key] = rays
+        _RAY_CACHE[key] = (rays, np.ascontiguousarray(rays[..., 2]))
+        rays = _RAY_CACHE[key]
     return rays
+
+
+_BOX_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+
+
+def _exclude(keep: np.ndarray, depth: np.ndarray, rays: np.ndarray, pose: np.ndarray, k: np.ndarray,
+             boxes) -> np.ndarray:
+    """Pixels of ``keep`` whose world point lies inside one of the (pose 4x4, half extents) boxes. Each box
+    is tested only on the pixels inside its projected outline (the convex hull of its corners)."""
+    hgt, wid = keep.shape
+    eye, r_cw = pose[:3, 3], pose[:3, :3].T
+    inside = np.zeros((hgt, wid), bool)
+    for box_pose, half in boxes:
+        box_pose, half = np.asarray(box_pose, float), np.asarray(half, float)
+        corners = box_pose[:3, 3] + (_BOX_SIGNS * half) @ box_pose[:3, :3].T
+        pc = (corners - eye) @ r_cw.T
+        if (pc[:, 2] <= 1e-3).any():  # reaches behind the camera: test the whole image
+            x0, y0, x1, y1, poly = 0, 0, wid, hgt, None
+        else:
+            uv = np.column_stack([k[0, 0] * pc[:, 0] / pc[:, 2] + k[0, 2], k[1, 1] * pc[:, 1] / pc[:, 2] + k[1, 2]])
+            x0, y0 = (np.floor(uv.min(axis=0)) - 2).astype(int)
+            x1, y1 = (np.ceil(uv.max(axis=0)) + 3).astype(int)
+            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, wid), min(y1, hgt)
+            if x0 >= x1 or y0 >= y1:
+                continue
+            poly = np.zeros((y1 - y0, x1 - x0), np.uint8)
+            hull = cv2.convexHull(np.round(uv - (x0, y0)).astype(np.int32))
+            cv2.fillConvexPoly(poly, hull, 1)
+            cv2.polylines(poly, [hull], True, 1, thickness=3)  # a pixel of slack all round
+        sub = keep[y0:y1, x0:x1] if poly is None else keep[y0:y1, x0:x1] & poly.view(bool)
+        vv, uu = np.nonzero(sub)
+        if not len(vv):
+            continue
+        vv += y0
+        uu += x0
+        p = depth[vv, uu, None].astype(np.float64) * rays[vv, uu] + eye
+        q = (p - box_pose[:3, 3]) @ box_pose[:3, :3]
+        hit = np.all(np.abs(q) <= half, axis=1)
+        inside[vv[hit], uu[hit]] = True
+    return inside
+
+
+def _edges(depth: np.ndarray, valid: np.ndarray, jump: float) -> np.ndarray:
+    """Pixels next to a depth jump larger than ``jump``; a dropout between two surfaces takes its farthest
+    neighbour's depth, so that the gap is an edge too."""
+    filled = np.where(valid, depth, cv2.dilate(depth, np.ones((3, 3), np.uint8)))
+    known = filled > 0
+    jx = (np.abs(filled[:, 1:] - filled[:, :-1]) > jump) & known[:, 1:] & known[:, :-1]
+    jy = (np.abs(filled[1:] - filled[:-1]) > jump) & known[1:] & known[:-1]
+    edge = np.zeros(depth.shape, bool)
+    edge[:, 1:] |= jx
+    edge[:, :-1] |= jx
+    edge[1:, :] |= jy
+    edge[:-1, :] |= jy
+    return edge
+
+
+@dataclass
+class _Scene:
+    """The masking stage's output, cropped to the region of interest (``roi``: x0, y0 of the crop in the
+    image): depth, validity, above-table pixels, rays; and the full-frame images the scorer reads."""
+
+    roi: tuple[int, int]
+    depth: np.ndarray
+    valid: np.ndarray
+    keep: np.ndarray
+    candidate: np.ndarray
+    classes: np.ndarray
+    rays: np.ndarray
+    views: Views
+
+
+def _masks(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> _Scene | str:
+    """Stage 1: what stands on the table in the workspace (minus the excluded boxes), its colour classes and
+    its depth edges, on the smallest image crop that holds it. A string says why there is nothing."""
+    depth = np.array(frame.depth, dtype=np.float32)  # a copy: the frame is not modified
+    valid = (depth > 0) & (depth < np.inf)  # NaN, inf and negative depths are no return
+    if not valid.any():
+        return "depth frame has no valid return"
+    depth[~valid] = 0.0
+    k, pose = np.asarray(frame.intrinsics, float), np.asarray(frame.camera_pose, float)
+    hgt, wid = depth.shape
+    rays, ray_z = _world_rays(k, pose, hgt, wid)
+    x0, x1, y0, y1, z1 = config.workspace
+    # Height first (one plane): most of the image is table. Then x and y of what stands above it.
+    wz = depth * ray_z + np.float32(pose[2, 3])
+    keep = valid & (wz > config.table_clearance) & (wz < z1)
+    kv, ku = np.nonzero(keep)
+    d = depth[kv, ku]
+    wx = d * rays[kv, ku, 0] + np.float32(pose[0, 3])
+    wy = d * rays[kv, ku, 1] + np.float32(pose[1, 3])
+    out = ~((wx > x0) & (wx < x1) & (wy > y0) & (wy < y1))
+    keep[kv[out], ku[out]] = False
+    hidden = _exclude(keep, depth, rays, pose, k, exclude_boxes) if exclude_boxes else None
+    if hidden is not None:
+        keep &= ~hidden
+    rows, cols = np.nonzero(keep.any(axis=1))[0], np.nonzero(keep.any(axis=0))[0]
+    if not len(rows):
+        return "no object found"
+    pad = 3
+    r0, r1 = max(rows[0] - pad, 0), min(rows[-1] + pad + 1, hgt)
+    c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + pad + 1, wid)
+    crop = (slice(r0, r1), slice(c0, c1))
+    dc, vc, kc = depth[crop], valid[crop], keep[crop]
+    above = kc.view(np.uint8)
+    blocked = (vc & ~kc).view(np.uint8)
+    # Dropouts inside an object: close small holes, but never over pixels known to be table or excluded.
+    above = cv2.morphologyEx(above, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) & (1 - blocked)
+    candidate = above.astype(bool) & ~_edges(dc, vc, config.depth_edge)
+    classes = np.zeros((hgt, wid), np.uint8)  # 'other' outside the crop: nothing stands there
+    classes[crop] = color_classes(np.asarray(frame.color)[crop])
+    hidden_wide = None
+    if hidden is not None and hidden[crop].any():
+        hidden_wide = np.zeros((hgt, wid), bool)
+        hidden_wide[crop] = cv2.dilate(hidden[crop].view(np.uint8), np.ones((5, 5), np.uint8)).view(bool)
+    views = Views(depth, classes, CLASS_ID, k, pose, config.sigma0, config.sigma2, hidden_wide)
+    return _Scene((c0, r0), dc, vc, kc, candidate, classes[crop], rays[crop], views)
 
 
 def perceive(frame: CameraFrame, config: PerceptionConfig = PerceptionConfig(),
@@ -206,104 +314,88 @@ def perceive(frame: CameraFrame, config: PerceptionConfig = PerceptionConfig(),
         return PerceptionResult([], [], f"perception failed on this frame: {type(exc).__name__}: {exc}")
 
 
+def _cloud(points: np.ndarray, config: PerceptionConfig) -> tuple[np.ndarray, object]:
+    """Stage 2: a mask's points as an Open3D cloud, thinned on a ``voxel`` grid (each voxel's points averaged)
+    to at most ``max_points``, in a fixed shuffled order (the fits use leading subsets). Returns the points
+    (N,3) and the cloud of the first 300 (ICP's source)."""
+    cloud = point_cloud(points)
+    if config.voxel > 0:
+        cloud = cloud.voxel_down_sample(config.voxel)
+    pts = np.asarray(cloud.points)
+    order = np.random.default_rng(len(pts)).permutation(len(pts))[:config.max_points]
+    pts = pts[order]
+    return pts, point_cloud(pts[:300])
+
+
 def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> PerceptionResult:
-    depth = np.nan_to_num(np.asarray(frame.depth, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-    depth[depth < 0] = 0.0
-    valid = depth > 0
-    if not valid.any():
-        return PerceptionResult([], [], "depth frame has no valid return")
-    k, pose = np.asarray(frame.intrinsics, float), np.asarray(frame.camera_pose, float)
-    hgt, wid = depth.shape
-
-    # World points of every pixel (rays cached per camera); what stands on the table in the workspace.
-    rays = _world_rays(k, pose, hgt, wid)
-    points_img = depth[..., None] * rays + pose[:3, 3].astype(np.float32)
-    wx, wy, wz = points_img[..., 0], points_img[..., 1], points_img[..., 2]
-    x0, x1, y0, y1, z1 = config.workspace
-    keep = valid & (wz > config.table_clearance) & (wz < z1) & (wx > x0) & (wx < x1) & (wy > y0) & (wy < y1)
-    hidden = np.zeros((hgt, wid), np.uint8)  # pixels of excluded bodies: what is behind them is unseen
-    if exclude_boxes:
-        kv, ku = np.nonzero(keep)
-        cand = points_img[kv, ku]
-        lo = np.min([np.asarray(p)[:3, 3] - np.abs(np.asarray(p)[:3, :3]) @ np.asarray(h) for p, h in exclude_boxes], axis=0)
-        hi = np.max([np.asarray(p)[:3, 3] + np.abs(np.asarray(p)[:3, :3]) @ np.asarray(h) for p, h in exclude_boxes], axis=0)
-        near = np.nonzero(np.all((cand >= lo) & (cand <= hi), axis=1))[0]
-        inside = near[_boxes_mask(cand[near].astype(np.float64), exclude_boxes)]
-        keep[kv[inside], ku[inside]] = False
-        hidden[kv[inside], ku[inside]] = 1
-    above = keep.view(np.uint8)
-    blocked = (valid & ~keep).view(np.uint8)
-    # Dropouts inside an object: close small holes, but never over pixels known to be table or excluded.
-    above = cv2.morphologyEx(above, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) & (1 - blocked)
-
-    # Depth edges cut masks where one surface passes in front of another.
-    # (a dropout between two surfaces takes its farthest neighbour's depth, so that the gap is an edge too)
-    filled = np.where(valid, depth, cv2.dilate(depth, np.ones((3, 3), np.uint8)))
-    dd = np.where(filled > 0, filled, np.nan)
-    edge = np.zeros((hgt, wid), bool)
-    with np.errstate(invalid="ignore"):
-        jx = np.abs(np.diff(dd, axis=1)) > config.depth_edge
-        jy = np.abs(np.diff(dd, axis=0)) > config.depth_edge
-    edge[:, 1:] |= jx
-    edge[:, :-1] |= jx
-    edge[1:, :] |= jy
-    edge[:-1, :] |= jy
-
-    classes = color_classes(np.asarray(frame.color))
-    views = Views(depth, classes, CLASS_ID, k, pose, config.sigma0, config.sigma2,
-                  cv2.dilate(hidden, np.ones((5, 5), np.uint8)).astype(bool) if hidden.any() else None)
+    scene = _masks(frame, config, exclude_boxes)
+    if isinstance(scene, str):
+        return PerceptionResult([], [], scene)
+    views, pose = scene.views, scene.views.pose
+    ox, oy = scene.roi
     models = [MODELS[name] for name in config.objects]
-    candidate = (above.astype(bool) & ~edge)
     found: list[tuple] = []   # (label, parameters, score, pixels, all scores, (points, tolerances))
     rest: list[tuple] = []    # masks no model explains
     unknown: list[UnknownObject] = []
-    rng = np.random.default_rng(0)
-    occluder = np.zeros((hgt, wid), np.uint8)  # the obstacle's pixels, once it is found
+    occluder = np.zeros(scene.keep.shape, np.uint8)  # the obstacle's pixels, once it is found
+    kernel3 = np.ones((3, 3), np.uint8)
     # The obstacle (white) first: where it passes in front of an object, the object's visible pieces on
     # either side of it are joined through its pixels into one mask.
     for cname in ("white", *[c for c in COLOR_CLASSES if c != "white"]):
         cid = CLASS_ID[cname]
-        mask = (candidate & (classes == cid)).astype(np.uint8)
+        mask = (scene.candidate & (scene.classes == cid)).view(np.uint8)
         if not mask.any():
             continue
         bridged = mask | occluder if cname != "white" and occluder.any() else mask
         count, labels, stats, _ = cv2.connectedComponentsWithStats(bridged, connectivity=8)
-        if bridged is not mask:
-            labels = np.where(mask.astype(bool), labels, 0)
         for comp in range(1, count):
-            sub = labels[stats[comp, 1]:stats[comp, 1] + stats[comp, 3], stats[comp, 0]:stats[comp, 0] + stats[comp, 2]]
-            npix = int((sub == comp).sum()) if bridged is not mask else int(stats[comp, cv2.CC_STAT_AREA])
+            x, y, w, h = stats[comp, :4]
+            if stats[comp, cv2.CC_STAT_AREA] < config.min_pixels:
+                continue
+            sub = (labels[y:y + h, x:x + w] == comp)
+            if bridged is not mask:
+                sub &= mask[y:y + h, x:x + w].view(bool)
+            pv, pu = np.nonzero(sub)
+            npix = len(pv)
             if npix < config.min_pixels:
                 continue
-            pv, pu = np.nonzero(sub == comp)
-            pv, pu = pv + stats[comp, 1], pu + stats[comp, 0]
-            has = valid[pv, pu]
-            pts = points_img[pv[has], pu[has]].astype(np.float64)
-            if len(pts) < 20:
+            pv, pu = pv + y, pu + x
+            has = scene.valid[pv, pu]
+            pv_d, pu_d = pv[has], pu[has]
+            if len(pv_d) < 20:
                 continue
-            take = min(len(pts), config.max_points)
-            sel = pts[rng.choice(len(pts), take, replace=False)]  # shuffled: fits use leading subsets
-            sel_depth = (sel - pose[:3, 3]) @ pose[:3, :3][:, 2]
-            tol = views.tol(sel_depth)
-            outline = _outline(labels, comp, stats[comp], keep, depth, rays, config) if config.silhouette else None
+            pts = scene.depth[pv_d, pu_d, None].astype(np.float64) * scene.rays[pv_d, pu_d] + pose[:3, 3]
+            sel, cloud = _cloud(pts, config)
+            if len(sel) < 20:
+                continue
+            tol = views.tol((sel - pose[:3, 3]) @ pose[:3, :3][:, 2])
+            outline = _outline(sub, (x, y), scene, config) if config.silhouette else None
             scores: dict[str, float] = {}
             fits: dict[str, np.ndarray] = {}
+            plates: dict[str, float] = {}  # unseen length of each plate model
             seg_lo, seg_hi = np.percentile(sel[:300], [3, 97], axis=0)
+            plate = None
             for model in models:
                 if cname not in model.colors or not _could_be(model, seg_lo, seg_hi):
                     continue
                 if model.kind == "obstacle":
-                    plate = fit_plate(model, np.column_stack([pu, pv]).astype(float), pts, views)
                     if plate is None:
+                        border = sub.view(np.uint8) & (1 - cv2.erode(sub.view(np.uint8), kernel3, borderType=cv2.BORDER_CONSTANT, borderValue=0))
+                        bv, bu = np.nonzero(border)
+                        plate = plate_view(np.column_stack([bu + x + ox, bv + y + oy]).astype(float), sel, views)
+                        if plate is None:
+                            plate = False
+                    fit = fit_plate(model, plate or None)
+                    if fit is None:
                         continue
-                    theta, agreement = plate
+                    theta, _, plates[model.label] = fit
                     s = label_score(model, theta, [], sel[:300], tol[:300], views, config.top_k)
-                    # Of two plates that explain the view, the one that needs less unseen area wins.
-                    fits[model.label], scores[model.label] = theta, s * (0.9 + 0.1 * agreement)
+                    fits[model.label], scores[model.label] = theta, s
                 else:
-                    theta, score, _ = fit_model(model, sel, tol, views, config.n_yaw, config.top_k,
-                                                outline if config.silhouette else None)
-                    fits[model.label], scores[model.label] = theta, score
+                    theta, hyp, agreement = fit_model(model, sel, tol, views, config.n_yaw, config.top_k, outline, cloud)
+                    fits[model.label] = theta
+                    scores[model.label] = label_score(model, theta, hyp, sel[:300], tol[:300], views, config.top_k) * agreement
+            _prefer_compact_plate(scores, plates)
             best = max(scores, key=scores.get) if scores else None
             if best is not None and scores[best] >= config.min_score:
                 found.append((best, fits[best], scores[best], npix, scores, (sel, tol)))
@@ -327,6 +419,20 @@ def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> Pe
     return PerceptionResult(detections, unknown, None if detections or unknown else "no object found")
 
 
+def _prefer_compact_plate(scores: dict[str, float], unseen: dict[str, float], margin: float = 0.1) -> None:
+    """Of the plate models that explain a mask about equally well (scores within ``margin`` of the best), the
+    one that needs the least unseen length wins: where the robot hides part of a plate, a larger plate
+    would fit the visible part as well as the right one. The others are scored just below it."""
+    if len(unseen) < 2:
+        return
+    top = max(scores[k] for k in unseen)
+    tied = [k for k in unseen if scores[k] >= top - margin]
+    pick = min(tied, key=lambda k: (round(unseen[k], 3), -scores[k]))
+    for k in tied:
+        if k != pick and scores[k] >= scores[pick]:
+            scores[k] = scores[pick] - 1e-3
+
+
 def _could_be(model: ObjectModel, seg_lo: np.ndarray, seg_hi: np.ndarray, margin: float = 0.012) -> bool:
     """Cheap rejection before any fit: a mask higher or wider than the model can be is not that model."""
     reach = model.samples if "joint" in model.free else model.samples[:, :2]  # a lever sweeps its length
@@ -343,23 +449,25 @@ def _could_be(model: ObjectModel, seg_lo: np.ndarray, seg_hi: np.ndarray, margin
     return float(np.hypot(*(seg_hi[:2] - seg_lo[:2]))) <= 2 * radius + margin
 
 
-def _outline(labels: np.ndarray, comp: int, stat: np.ndarray, above: np.ndarray, depth: np.ndarray,
-             rays: np.ndarray, config: PerceptionConfig):
+def _outline(sub: np.ndarray, origin: tuple[int, int], scene: "_Scene", config: PerceptionConfig):
     """World rays of a mask's border pixels and of the background pixels just outside it (only where the
-    background is farther away, so that an occluder's edge is not taken for the object's outline)."""
-    hgt, wid = labels.shape
-    x0, y0 = max(stat[0] - 2, 0), max(stat[1] - 2, 0)
-    x1, y1 = min(stat[0] + stat[2] + 2, wid), min(stat[1] + stat[3] + 2, hgt)
-    m = (labels[y0:y1, x0:x1] == comp).astype(np.uint8)
+    background is farther away, so that an occluder's edge is not taken for the object's outline). ``sub``:
+    the mask on its bounding box, whose corner is ``origin`` in the scene's crop."""
+    hgt, wid = scene.keep.shape
+    x, y = origin
+    x0, y0 = max(x - 2, 0), max(y - 2, 0)
+    x1, y1 = min(x + sub.shape[1] + 2, wid), min(y + sub.shape[0] + 2, hgt)
+    m = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    m[y - y0:y - y0 + sub.shape[0], x - x0:x - x0 + sub.shape[1]] = sub
     kernel = np.ones((3, 3), np.uint8)
     inner = m & (1 - cv2.erode(m, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0))
     outer = cv2.dilate(m, kernel) & (1 - m)
-    d = depth[y0:y1, x0:x1]
+    d = scene.depth[y0:y1, x0:x1]
     seg_depth = d[m.astype(bool)]
     seg_depth = seg_depth[seg_depth > 0]
     if len(seg_depth) == 0:
         return None
-    background = (d > 0) & (~above[y0:y1, x0:x1] | (d > np.percentile(seg_depth, 98) + 0.01))
+    background = (d > 0) & (~scene.keep[y0:y1, x0:x1] | (d > np.percentile(seg_depth, 98) + 0.01))
     outer = outer.astype(bool) & background
     vi, ui = np.nonzero(inner)
     vo, uo = np.nonzero(outer)
@@ -372,7 +480,7 @@ def _outline(labels: np.ndarray, comp: int, stat: np.ndarray, above: np.ndarray,
         vo, uo = vo[k], uo[k]
     if len(vi) < 5 or len(vo) < 5:
         return None
-    return (rays[vi + y0, ui + x0].astype(np.float64), rays[vo + y0, uo + x0].astype(np.float64))
+    return (scene.rays[vi + y0, ui + x0].astype(np.float64), scene.rays[vo + y0, uo + x0].astype(np.float64))
 
 
 def _one_per_label(found: list[tuple]) -> tuple[list[tuple], list[tuple]]:

@@ -1,17 +1,114 @@
 """Model-based registration: signed distances to the primitives, a batched robust Gauss-Newton (point to
-model-surface ICP) over many pose hypotheses at once, a view score (data-to-model inliers times
-model-to-data confirmation in the depth image), and the thin-plate fit from its top face."""
+model-surface) over many pose hypotheses at once for the global search, Open3D's point-to-plane ICP
+(scene cloud to the model's dense surface cloud, robust kernel) for the refinement, a view score
+(data-to-model inliers times model-to-data confirmation in the depth image), and the thin-plate fit from
+its top face."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from capture.perception.models import ObjectModel, rot_z
+from capture.perception.models import ObjectModel, rot_y, rot_z
+from twincell.errors import DependencyNotInstalled
 
-__all__ = ["model_sdf", "refine", "view_scores", "fit_model", "fit_plate", "Views", "Silhouette"]
+__all__ = ["model_sdf", "refine", "view_scores", "fit_model", "fit_plate", "plate_view", "PlateView", "Views", "Silhouette", "open3d",
+           "point_cloud", "model_cloud", "icp_refine"]
+
+
+def open3d():
+    """The open3d module (imported on first use: it takes a while to load)."""
+    try:
+        import open3d as o3d  # noqa: PLC0415
+    except ImportError as exc:
+        raise DependencyNotInstalled("perception needs open3d: pip install open3d==0.20.* (and the system library "
+                                     "libusb-1.0-0: apt-get install libusb-1.0-0)") from exc
+    return o3d
+
+
+def point_cloud(points: np.ndarray):
+    """An Open3D point cloud of (N,3) world points."""
+    o3d = open3d()
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
+
+
+_MODEL_CLOUDS: dict[str, object] = {}
+
+
+def model_cloud(model: ObjectModel, spacing: float = 0.0015, limit: int = 2500):
+    """The model's surface as an Open3D cloud with its (exact) outward normals, in the object frame at
+    joint 0 (a tilted part: in the lever's frame), ``spacing`` apart or coarser so that it holds at most
+    about ``limit`` points (ICP searches it once per correspondence). Built once per model; ICP's target."""
+    cloud = _MODEL_CLOUDS.get(model.label)
+    if cloud is None:
+        from capture.perception.models import _sample_part  # noqa: PLC0415
+
+        area = 0.0
+        for part in model.parts:
+            a, b, c = part.size if part.shape == "box" else (part.size[0], part.size[0], part.size[1])
+            area += 8 * (a * b + b * c + a * c) if part.shape == "box" else 2 * math.pi * a * (a + 2 * c)
+        spacing = max(spacing, math.sqrt(area / limit))
+        pts, nrm = zip(*(_sample_part(part, spacing) for part in model.parts))
+        cloud = point_cloud(np.concatenate(pts))
+        cloud.normals = open3d().utility.Vector3dVector(np.concatenate(nrm))
+        _MODEL_CLOUDS[model.label] = cloud
+    return cloud
+
+
+def _rigid(model: ObjectModel) -> str | None:
+    """How the model's parts move with its parameters: "frame" (all with the object frame), "tilted" (all
+    with the lever frame) or None (a mix: not one rigid body)."""
+    tilted = {p.tilted for p in model.parts}
+    return None if len(tilted) > 1 else ("tilted" if tilted.pop() else "frame")
+
+
+def _body_pose(model: ObjectModel, theta: np.ndarray) -> np.ndarray:
+    m = model.pose_matrix(theta)
+    if _rigid(model) == "tilted":
+        m[:3, :3] = m[:3, :3] @ rot_y(float(theta[4]))
+    return m
+
+
+def icp_refine(model: ObjectModel, cloud, theta: np.ndarray, max_distance: float = 0.006,
+               iterations: int = 10, kernel: float = 0.002) -> np.ndarray:
+    """Refine parameters ``theta`` (5,) with Open3D's point-to-plane ICP of the scene ``cloud`` to the model's
+    surface cloud (Tukey kernel of width ``kernel``), then project the rigid 6-DoF result onto the model's
+    free parameters (x, y, z, yaw, lever tilt; the others keep their values). Returns ``theta`` unchanged
+    when the model is not one rigid body or ICP finds too few correspondences."""
+    if _rigid(model) is None or not len(cloud.points):
+        return theta
+    reg = open3d().pipelines.registration
+    result = reg.registration_icp(
+        cloud, model_cloud(model), max_distance, np.linalg.inv(_body_pose(model, theta)),
+        reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=kernel)),
+        reg.ICPConvergenceCriteria(relative_fitness=1e-5, relative_rmse=1e-5, max_iteration=iterations))
+    t = np.linalg.inv(result.transformation)
+    if result.fitness < 0.3 or not np.all(np.isfinite(t)):
+        return theta
+    out = theta.copy()
+    free = set(model.free)
+    for i, name in enumerate(("x", "y", "z")):
+        if name in free:
+            out[i] = t[i, 3]
+    r = t[:3, :3]
+    if _rigid(model) == "tilted":  # R = Rz(yaw) Ry(joint): the y axis stays horizontal
+        yaw = math.atan2(-r[0, 1], r[1, 1])
+        m = rot_z(yaw).T @ r
+        joint = math.atan2(m[0, 2], m[0, 0])
+    else:
+        yaw, joint = math.atan2(r[1, 0], r[0, 0]), theta[4]
+    if "yaw" in free:
+        out[3] = yaw
+    if "joint" in free:
+        out[4] = np.clip(joint, *model.joint_range)
+    if "z" in free:
+        out[2] = np.clip(out[2], *model.z_range)
+    if np.linalg.norm(out[:3] - theta[:3]) > 0.02:  # ICP ran off: keep the global search's pose
+        return theta
+    return out
 
 SIDE_FACE = 1.0  # share of the visible side face that the outline of a thin plate carries
 SILHOUETTE_WEIGHT = 1.0  # outline ray residuals against point-to-surface residuals, in the final refinement
@@ -199,9 +296,11 @@ def initial_hypotheses(model: ObjectModel, points: np.ndarray, eye: np.ndarray, 
 
 
 def fit_model(model: ObjectModel, points: np.ndarray, point_tol: np.ndarray, views: Views,
-              n_yaw: int = 12, top: int = 10, outline=None) -> tuple[np.ndarray, float, float]:
-    """Global yaw search then ICP refinement (and the outline's rays, for targets). Returns (parameters,
-    label score: see ``label_score``, score of the fitted view)."""
+              n_yaw: int = 12, top: int = 10, outline=None, cloud=None) -> tuple[np.ndarray, np.ndarray, float]:
+    """Global yaw search (batched Gauss-Newton from a grid of hypotheses, scored against the view), then
+    Open3D ICP of ``cloud`` (the mask's cloud; the points', if None) to the model from the best one, and for
+    targets a last refinement on the outline's rays. Returns (parameters, scores of the search's refined
+    hypotheses, outline agreement in [0, 1]: 1 without an outline)."""
     if model.kind == "fixture":  # context objects: a coarser fit is enough
         points, point_tol = points[:300], point_tol[:300]
     theta = initial_hypotheses(model, points, views.eye, n_yaw)
@@ -214,7 +313,10 @@ def fit_model(model: ObjectModel, points: np.ndarray, point_tol: np.ndarray, vie
     theta = refine(model, points[:200], theta[order], 3, cutoff=0.01)
     score, _, _ = view_scores(model, theta, some, some_tol, views)
     best = int(np.argmax(score))
-    final = refine(model, points, theta[best:best + 1], 4, delta=0.002, cutoff=0.008)
+    if model.symmetry == 0 or _rigid(model) is None:  # a round cap: ICP's free spin; no rigid body
+        final = refine(model, points, theta[best:best + 1], 4, delta=0.002, cutoff=0.008)
+    else:
+        final = icp_refine(model, point_cloud(points[:300]) if cloud is None else cloud, theta[best])[None]
     agreement = 1.0
     if outline is not None and model.kind == "target":
         radius = float(np.linalg.norm(model.samples, axis=1).max()) + 0.004
@@ -222,9 +324,7 @@ def fit_model(model: ObjectModel, points: np.ndarray, point_tol: np.ndarray, vie
         sil = Silhouette(views.eye, outline[0], outline[1], centre, radius, weight=SILHOUETTE_WEIGHT)
         final = refine(model, points, final, 3, delta=0.002, cutoff=0.008, silhouette=sil)
         agreement = sil.agreement(model, final[0])  # the outline must fit too: shape, not just surface
-    s_final, _, _ = view_scores(model, final, some, some_tol, views)
-    return (final[0], label_score(model, final[0], score, some, some_tol, views, top) * agreement,
-            float(s_final[0]))
+    return final[0], score, agreement
 
 
 def codebook_views(model: ObjectModel, theta: np.ndarray) -> np.ndarray:
@@ -254,57 +354,81 @@ def label_score(model: ObjectModel, theta: np.ndarray, hypothesis_scores: np.nda
     return float(scores.mean())
 
 
-def fit_plate(model: ObjectModel, pixels_uv: np.ndarray, points: np.ndarray, views: Views,
-              min_height: float = 0.05) -> tuple[np.ndarray, float] | None:
-    """A thin plate from its top face: a robust horizontal plane for the height, each pixel's ray cut with
-    that plane for an exact outline, the outline's rectangle (corrected for the visible side faces) for
-    x, y and yaw. Returns (parameters (x, y, z, yaw, 0), size agreement in (0, 1]: how little of the model
-    lies beyond the seen outline) or None when this is no plate."""
-    if len(points) < 30:
+@dataclass(frozen=True)
+class PlateView:
+    """What the camera sees of a thin horizontal plate, shared by every plate model tried on one mask: the
+    top face's height, the outline's rectangle in the table plane (centre, axes ``r``, yaw, the outline's
+    points in its frame and their pixels), the camera's place in that frame, which outline pixels lie on
+    the image border or next to an excluded body."""
+
+    z_top: float
+    centre: np.ndarray
+    r: np.ndarray
+    yaw: float
+    local: np.ndarray
+    eye_local: np.ndarray
+    height: float
+    at_border: np.ndarray
+
+
+def plate_view(pixels_uv: np.ndarray, points: np.ndarray, views: Views, min_height: float = 0.05) -> PlateView | None:
+    """The plate evidence of a mask: a robust horizontal plane through its points for the height, each
+    outline pixel's ray (``pixels_uv``: the mask's border pixels) cut with that plane, the minimum-area
+    rectangle of those cuts. None when the points are not a horizontal plate high enough above the table."""
+    if len(points) < 30 or len(pixels_uv) < 8:
         return None
-    thickness = 2 * model.parts[0].size[2]
     z_top = float(np.median(points[:, 2]))
     near = np.abs(points[:, 2] - z_top) < 0.01
     if near.mean() < 0.7:
         return None
-    centred = points[near] - points[near].mean(axis=0)
-    normal = np.linalg.svd(centred, full_matrices=False)[2][2]
+    top = points[near]
+    normal = np.linalg.svd(top - top.mean(axis=0), full_matrices=False)[2][2]
     if abs(normal[2]) < 0.97:
         return None
-    top = points[near]
     z_top = float(np.percentile(top[:, 2], 50))
     if z_top < min_height:
         return None
     k_inv = np.linalg.inv(views.k)
-    rays = np.column_stack([pixels_uv, np.ones(len(pixels_uv))]) @ k_inv.T @ views.pose[:3, :3].T
+    rays = np.column_stack([pixels_uv, np.ones(len(pixels_uv))]) @ (views.pose[:3, :3] @ k_inv).T
     t = (z_top - views.eye[2]) / np.where(np.abs(rays[:, 2]) > 1e-9, rays[:, 2], -1e-9)
     xy = (views.eye[None, :] + rays * t[:, None])[:, :2]
     ok = (t > 0) & np.isfinite(t)
     xy, uv = xy[ok], pixels_uv[ok]
-    if len(xy) < 30:
+    if len(xy) < 8:
         return None
     (cx, cy), _, angle = cv2.minAreaRect(xy.astype(np.float32))
     yaw = math.radians(angle)
     r = rot_z(yaw)[:2, :2]
-    local = (xy - np.array([cx, cy])) @ r
-    lo, hi = local.min(axis=0), local.max(axis=0)
-    eye_local = (views.eye[:2] - np.array([cx, cy])) @ r
-    height = views.eye[2] - z_top
-    for axis in range(2):  # a visible side face stretches the outline toward the camera
-        if eye_local[axis] < lo[axis]:
-            lo[axis] += (lo[axis] - eye_local[axis]) * thickness / (height + thickness) * SIDE_FACE
-        elif eye_local[axis] > hi[axis]:
-            hi[axis] -= (eye_local[axis] - hi[axis]) * thickness / (height + thickness) * SIDE_FACE
-    # A side cut by the image border, or by the robot in front, is not the plate's edge: the plate goes on.
+    centre = np.array([cx, cy])
     hgt, wid = views.depth.shape
     at_border = (uv[:, 0] <= 1) | (uv[:, 0] >= wid - 2) | (uv[:, 1] <= 1) | (uv[:, 1] >= hgt - 2)
     if views.hidden is not None:
         at_border |= views.hidden[uv[:, 1].astype(int), uv[:, 0].astype(int)]
+    return PlateView(z_top, centre, r, yaw, (xy - centre) @ r, (views.eye[:2] - centre) @ r,
+                     float(views.eye[2] - z_top), at_border)
+
+
+def fit_plate(model: ObjectModel, view: PlateView | None) -> tuple[np.ndarray, float, float] | None:
+    """A plate model on a mask's plate evidence: the outline's rectangle (corrected for the visible side
+    faces; a side cut by the image border or an excluded body extended to the model's length) for x, y and
+    yaw. Returns (parameters (x, y, z, yaw, 0), size agreement in (0, 1]: how little of the model lies
+    beyond the seen outline, that unseen length in metres) or None."""
+    if view is None:
+        return None
+    thickness = 2 * model.parts[0].size[2]
+    local = view.local
+    lo, hi = local.min(axis=0), local.max(axis=0)
+    for axis in range(2):  # a visible side face stretches the outline toward the camera
+        if view.eye_local[axis] < lo[axis]:
+            lo[axis] += (lo[axis] - view.eye_local[axis]) * thickness / (view.height + thickness) * SIDE_FACE
+        elif view.eye_local[axis] > hi[axis]:
+            hi[axis] -= (view.eye_local[axis] - hi[axis]) * thickness / (view.height + thickness) * SIDE_FACE
+    # A side cut by the image border, or by the robot in front, is not the plate's edge: the plate goes on.
     cut = np.zeros((2, 2), bool)  # [axis, (lo, hi)]
     for axis in range(2):
         for side, edge in ((0, lo[axis]), (1, hi[axis])):
             on_side = np.abs(local[:, axis] - edge) < 0.004
-            cut[axis, side] = on_side.any() and at_border[on_side].mean() > 0.3
+            cut[axis, side] = on_side.any() and view.at_border[on_side].mean() > 0.3
     half = np.asarray(model.parts[0].size[:2])
     seen = hi - lo  # the outline's extent, before any cut side is extended
     best = None
@@ -321,8 +445,8 @@ def fit_plate(model: ObjectModel, pixels_uv: np.ndarray, points: np.ndarray, vie
         if best is None or mismatch < best[0]:
             best = (mismatch, swap, a, b, length)
     _, swap, lo, hi, length = best
-    centre = np.array([cx, cy]) + r @ ((lo + hi) / 2)
-    if swap:
-        yaw += math.pi / 2  # the model's x side lies along the outline's second axis
-    excess = np.maximum(length - seen - 0.005, 0.0).sum()  # model area the camera did not see
-    return np.array([centre[0], centre[1], z_top - thickness / 2, yaw, 0.0]), float(math.exp(-excess / 0.02))
+    centre = view.centre + view.r @ ((lo + hi) / 2)
+    yaw = view.yaw + (math.pi / 2 if swap else 0.0)  # the model's x side along the outline's second axis
+    excess = float(np.maximum(length - seen - 0.005, 0.0).sum())  # model length the camera did not see
+    return (np.array([centre[0], centre[1], view.z_top - thickness / 2, yaw, 0.0]), math.exp(-excess / 0.02),
+            excess)
