@@ -1,0 +1,245 @@
+"""The Zenoh bus of a cell: sessions, sequenced publishers and accounting subscribers.
+
+Every sample carries a 16-byte attachment: the topic's sequence number and the publisher's wall-clock
+time (ns). The payload is the message's protobuf bytes, untouched from publisher to log: the recorder
+writes what it receives and never re-encodes. Subscribers count what they receive per topic and the
+gaps in the sequence numbers (messages lost in transport), and a payload that does not parse is counted
+as malformed, never raised into the node.
+
+Defaults: peer mode on loopback, multicast scouting off, explicit endpoints. A session's peers find each
+other by connecting to one listening endpoint (gossip does the rest); ``connect`` to a router instead to
+spread cells over machines. Every cell has its own key space ``twincell/<cell>/…``.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import re
+import socket
+import struct
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import zenoh
+
+from capture.messages import Message, message_class, topic_key
+from twincell.errors import ConfigError
+
+__all__ = ["BusConfig", "Bus", "Publisher", "Subscription", "Sample", "free_port", "pack_attachment",
+           "unpack_attachment", "ATTACHMENT_SIZE"]
+
+_ATTACHMENT = struct.Struct("<QQ")  # sequence, publish time (ns since the epoch)
+ATTACHMENT_SIZE = _ATTACHMENT.size
+_CELL_NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
+_ENDPOINT = re.compile(r"^(tcp|udp|quic|tls|unixsock-stream)/.+")
+
+
+def pack_attachment(sequence: int, publish_ns: int) -> bytes:
+    return _ATTACHMENT.pack(sequence, publish_ns)
+
+
+def unpack_attachment(data: bytes | None) -> tuple[int, int] | None:
+    """(sequence, publish ns), or None when the attachment is missing or not ours."""
+    if data is None or len(data) != ATTACHMENT_SIZE:
+        return None
+    return _ATTACHMENT.unpack(data)
+
+
+def free_port() -> int:
+    """A TCP port on loopback that nothing listens on now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """Where a node's Zenoh session listens and connects. ``mode``: peer (default) or client (through a
+    router at ``connect``)."""
+
+    cell: str = "cell0"
+    mode: str = "peer"
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+
+    def __post_init__(self) -> None:
+        if not _CELL_NAME.match(self.cell):
+            raise ConfigError(f"cell name {self.cell!r} must be letters, digits, '_' or '-' (it is a key chunk)")
+        if self.mode not in ("peer", "client"):
+            raise ConfigError(f"bus mode must be 'peer' or 'client', got {self.mode!r}")
+        for endpoint in (*self.listen, *self.connect):
+            if not _ENDPOINT.match(endpoint):
+                raise ConfigError(f"bad endpoint {endpoint!r}; endpoints look like tcp/127.0.0.1:7447")
+        if self.mode == "client" and not self.connect:
+            raise ConfigError("client mode needs a router to connect to (connect=tcp/HOST:PORT)")
+
+    def to_dict(self) -> dict:
+        return {"cell": self.cell, "mode": self.mode, "listen": list(self.listen), "connect": list(self.connect),
+                "multicast_scouting": self.multicast_scouting}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "BusConfig":
+        return cls(cell=data.get("cell", "cell0"), mode=data.get("mode", "peer"),
+                   listen=tuple(data.get("listen", ("tcp/127.0.0.1:0",))), connect=tuple(data.get("connect", ())),
+                   multicast_scouting=bool(data.get("multicast_scouting", False)))
+
+    def zenoh_config(self) -> zenoh.Config:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(self.mode))
+        if self.mode == "peer":
+            conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        return conf
+
+
+class Sample(NamedTuple):
+    """One received message: its key, payload bytes, sequence, publisher's and our wall-clock times (ns)."""
+
+    key: str
+    payload: bytes
+    sequence: int
+    publish_ns: int
+    receive_ns: int
+
+
+@dataclass
+class TopicCounts:
+    published: int = 0
+    received: int = 0
+    malformed: int = 0
+    lost: int = 0
+
+
+class Publisher:
+    """A topic's publisher: numbers its messages from 1 and stamps the publish time."""
+
+    def __init__(self, bus: "Bus", suffix: str) -> None:
+        self.key = topic_key(bus.config.cell, suffix)
+        self._bus = bus
+        self._pub = bus.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                  reliability=zenoh.Reliability.RELIABLE)
+        self.sequence = 0
+
+    def put(self, message: Message | bytes, sequence: int | None = None) -> int:
+        """Publish a message (or its bytes, as they are); returns the sequence number it went with."""
+        payload = message if isinstance(message, (bytes, bytearray)) else message.SerializeToString()
+        self.sequence = self.sequence + 1 if sequence is None else int(sequence)
+        self._pub.put(bytes(payload), attachment=pack_attachment(self.sequence, time.time_ns()))
+        self._bus.counts[self.key].published += 1
+        return self.sequence
+
+    def next_sequence(self) -> int:
+        """The sequence number the next ``put`` will use (cores write it into their headers)."""
+        return self.sequence + 1
+
+
+class Subscription:
+    """Everything published on a key expression, in arrival order, in an unbounded queue (nothing is
+    dropped on our side; Zenoh's reliable transport blocks the publisher instead)."""
+
+    def __init__(self, bus: "Bus", key_expr: str) -> None:
+        self._bus = bus
+        self._queue: queue.SimpleQueue[Sample] = queue.SimpleQueue()
+        self._last: dict[str, int] = {}
+        self._sub = bus.session.declare_subscriber(key_expr, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        now = time.time_ns()
+        key = str(sample.key_expr)
+        meta = unpack_attachment(sample.attachment.to_bytes() if sample.attachment is not None else None)
+        sequence, publish_ns = meta if meta is not None else (0, 0)
+        counts = self._bus.counts[key]
+        counts.received += 1
+        last = self._last.get(key)
+        if meta is not None and last is not None and sequence > last + 1:
+            counts.lost += sequence - last - 1
+        if meta is not None:
+            self._last[key] = sequence
+        self._queue.put(Sample(key, sample.payload.to_bytes(), sequence, publish_ns, now))
+
+    def get(self, timeout: float | None = None) -> Sample | None:
+        """The next sample, waiting up to ``timeout`` seconds (None: forever); None on timeout."""
+        try:
+            return self._queue.get(timeout=timeout) if timeout is None or timeout > 0 else self._queue.get_nowait()
+        except queue.Empty:
+            return None
+
+    def drain(self) -> list[Sample]:
+        out = []
+        while True:
+            try:
+                out.append(self._queue.get_nowait())
+            except queue.Empty:
+                return out
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class Bus:
+    """One Zenoh session of one node of a cell."""
+
+    def __init__(self, config: BusConfig, node: str = "node") -> None:
+        self.config = config
+        self.node = node
+        try:
+            self.session = zenoh.open(config.zenoh_config())
+        except zenoh.ZError as exc:
+            raise ConfigError(f"cannot open a Zenoh session with {config.to_dict()}: {exc}") from exc
+        self.counts: dict[str, TopicCounts] = defaultdict(TopicCounts)
+        self._token = self.session.liveliness().declare_token(topic_key(config.cell, f"node/{node}"))
+
+    def key(self, suffix: str) -> str:
+        return topic_key(self.config.cell, suffix)
+
+    def publisher(self, suffix: str) -> Publisher:
+        return Publisher(self, suffix)
+
+    def subscribe(self, suffix_pattern: str) -> Subscription:
+        """Subscribe to ``twincell/<cell>/<suffix_pattern>`` (Zenoh wildcards allowed: ``**``)."""
+        return Subscription(self, self.key(suffix_pattern))
+
+    def decode(self, sample: Sample, expected: type[Message] | None = None) -> Message | None:
+        """The sample's message, or None (counted as malformed) when its bytes do not parse."""
+        cls = expected or message_class(sample.key)
+        if cls is None:
+            self.counts[sample.key].malformed += 1
+            return None
+        message = cls()
+        try:
+            message.ParseFromString(sample.payload)
+        except Exception:  # protobuf's DecodeError and friends: a bad payload must never stop the node
+            self.counts[sample.key].malformed += 1
+            return None
+        return message
+
+    def nodes_alive(self, timeout: float = 1.0) -> set[str]:
+        """Names of the nodes of this cell whose liveliness tokens are visible now."""
+        prefix = topic_key(self.config.cell, "node/")
+        names = set()
+        for reply in self.session.liveliness().get(prefix + "*", timeout=timeout):
+            if reply.ok is not None:
+                names.add(str(reply.ok.key_expr)[len(prefix):])
+        return names
+
+    def wait_for_nodes(self, names: set[str], timeout: float) -> set[str]:
+        """Wait until every named node is alive; returns those still missing at the timeout."""
+        deadline = time.monotonic() + timeout
+        missing = set(names)
+        while missing and time.monotonic() < deadline:
+            missing = set(names) - self.nodes_alive(timeout=0.5)
+            if missing:
+                time.sleep(0.05)
+        return missing
+
+    def close(self) -> None:
+        try:
+            self._token.undeclare()
+        finally:
+            self.session.close()
+
