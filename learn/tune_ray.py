@@ -109,6 +109,9 @@ def tune_ray(config: TuneConfig, address: str, storage: str | Path, trial_fn: Tr
             return converged(finished, config.n_initial, config.window, config.tolerance)
 
     root = str(Path(str(storage) + ".trials").resolve())
+    # Ray Tune keeps one trial pending at a time when a search algorithm proposes; as many as run at once
+    # lets every free CPU start a trial without waiting for the previous one to have started.
+    os.environ.setdefault("TUNE_MAX_PENDING_TRIALS_PG", str(concurrency or 64))
     ray.init(address=address, log_to_driver=False, runtime_env={"env_vars": {
         k: v for k, v in os.environ.items() if k.startswith("TWINCELL_")}})
     try:

@@ -5,13 +5,15 @@
 behaves as it does with real training. It is deterministic in (params, seed, steps). Environment
 variables make it misbehave on purpose, for the crash and kill tests (they cross into Ray workers and
 subprocesses): ``TWINCELL_TUNE_CRASH_AT=K`` raises in iteration K, ``TWINCELL_TUNE_KILL_AT=K`` sends
-SIGKILL to its own process in iteration K.
+SIGKILL to its own process in iteration K, ``TWINCELL_TUNE_SLEEP=S`` makes every stage take S seconds
+(so that parallel trials overlap in time).
 """
 
 from __future__ import annotations
 
 import os
 import signal
+import time
 
 import numpy as np
 
@@ -36,6 +38,7 @@ def synthetic_trial(spec) -> dict:
     kill = os.environ.get("TWINCELL_TUNE_KILL_AT")
     if kill is not None and spec.iteration == int(kill):
         os.kill(os.getpid(), signal.SIGKILL)
+    time.sleep(float(os.environ.get("TWINCELL_TUNE_SLEEP", "0")))
     steps = spec.steps + (sum(1 for _ in spec.init) and 10_000)  # a continued stage has trained more
     tasks = {t: synthetic_metrics(spec.params, spec.seed + i, steps) for i, t in enumerate(spec.tasks)}
     return {"tasks": tasks, "policies": {t: f"{spec.out_dir}/{t}.policy" for t in spec.tasks},
