@@ -43,7 +43,7 @@ from twincell.errors import ConfigError, TwincellError, UnknownNameError, check_
 __all__ = [
     "PARAMS", "TUNE_FORMAT", "SearchSpace", "Weights", "TuneConfig", "TrialSpec", "StudyMismatch",
     "y_bo", "mean_metrics", "initial_design", "converged", "promote", "derived_seed", "within_of_best",
-    "DeterministicGPSampler", "distributions", "train_and_evaluate", "open_study", "tune", "study_summary", "replay_trial",
+    "DeterministicGPSampler", "distributions", "train_and_evaluate", "open_study", "tune", "study_summary", "load_summary", "replay_trial",
 ]
 
 TUNE_FORMAT = 1  # version of the study record kept in the journal's study attributes
@@ -500,7 +500,9 @@ def tune(config: TuneConfig, storage: str | Path, trial_fn: TrialFn = train_and_
         k = len(done)
         if k >= config.trials or converged(values, config.n_initial, config.window, config.tolerance):
             break
-        if k < config.n_initial:
+        # a run killed between enqueueing and asking left its point waiting: that is this iteration's point
+        waiting = study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+        if k < config.n_initial and not waiting:
             study.enqueue_trial(design[k], user_attrs={"design": "initial"})
         trial = study.ask()
         trial.set_user_attr("iteration", k)
@@ -557,6 +559,15 @@ def study_summary(study, config: TuneConfig) -> dict:
 
 
 # -- replay -------------------------------------------------------------------------------------
+def load_summary(storage: str | Path) -> dict:
+    """``study_summary`` of a stored study, without running anything (serial or Ray)."""
+    import optuna
+
+    config = config_of_study(storage)
+    study = optuna.load_study(study_name=STUDY_NAME, storage=_journal(Path(storage)))
+    return study_summary(study, config)
+
+
 def replay_trial(storage: str | Path, iteration: int, trial_fn: TrialFn = train_and_evaluate,
                  out_dir: str | Path | None = None) -> dict:
     """Re-train and re-evaluate logged iteration ``iteration`` with its logged parameters, seed and

@@ -7,7 +7,7 @@ Examples::
     twincell tune --tasks pick_place cube_push --range D_T=0.2:0.4 --weights -1 0.5 5
     twincell tune --storage runs/tune.journal                 # killed? the same command resumes it
     twincell tune --replay runs/tune.journal --trial 9 --json  # re-train, re-evaluate, compare
-    twincell tune --report runs/tune_report --storage runs/tune.journal --trials 0    # plots only
+    twincell tune --show runs/tune.journal --report runs/tune_report    # a stored study: table, plots
     twincell tune --ray 127.0.0.1:6379 --cpus-per-trial 1 --storage runs/tune_ray.journal
 
 The study lives in an append-only Optuna journal file (``--storage``); running the same command again
@@ -78,6 +78,16 @@ def run(args: argparse.Namespace) -> int:
         return 0 if result["match"] else 1
     if args.trial is not None:
         raise ConfigError("--trial K goes with --replay STUDY")
+    if args.show:
+        from learn.tune import load_summary
+
+        summary = load_summary(args.show)
+        if not args.json:
+            for row in summary["trials"]:
+                _print_record({**row, "iteration": row["number"]} if row["value"] is not None
+                              else {"iteration": row["number"], "error": row.get("error", "failed")})
+        _finish(args, summary)
+        return 0
     config = _config(args)
     progress = None if args.json else _print_record
     if args.ray:
@@ -86,6 +96,11 @@ def run(args: argparse.Namespace) -> int:
         summary = tune_ray(config, args.ray, args.storage, cpus_per_trial=args.cpus_per_trial)
     else:
         summary = tune(config, args.storage, progress=progress)
+    _finish(args, summary)
+    return 0
+
+
+def _finish(args: argparse.Namespace, summary: dict) -> None:
     if args.report:
         from learn.tune_report import write_report
 
@@ -94,7 +109,6 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
     else:
         _print_summary(summary)
-    return 0
 
 
 def add_tune_parser(sub: argparse._SubParsersAction) -> None:
@@ -123,6 +137,7 @@ def add_tune_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cpus-per-trial", type=float, default=1, help="CPUs each Ray trial declares (default 1)")
     p.add_argument("--replay", metavar="STUDY", help="re-run one logged iteration of STUDY (with --trial)")
     p.add_argument("--trial", type=int, help="the iteration to re-run with --replay")
+    p.add_argument("--show", metavar="STUDY", help="print a stored study (and --report it) without running")
     p.add_argument("--report", metavar="DIR", help="write the Fig. 8 plots and summary.md here")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)

@@ -188,6 +188,17 @@ def test_a_killed_study_resumes_with_the_parameters_it_would_have_had(tmp_path):
     assert resumed["trials"][9]["params"] == unkilled["trials"][9]["params"]  # a GP proposal, after a restart
 
 
+def test_a_kill_between_enqueue_and_ask_leaves_no_stray_point(tmp_path):
+    config = TuneConfig(**SYNTH, trials=9)
+    storage = tmp_path / "s.journal"
+    tune(TuneConfig(**SYNTH, trials=2), storage, trial_fn=synthetic_trial)
+    study = open_study(config, storage)
+    study.enqueue_trial(initial_design(config.space, 7, 0)[2], user_attrs={"design": "initial"})  # then killed
+    resumed = tune(config, storage, trial_fn=synthetic_trial)
+    whole = tune(config, tmp_path / "whole.journal", trial_fn=synthetic_trial)
+    assert _sequence(resumed) == _sequence(whole)
+
+
 def test_a_crashed_trial_is_logged_with_its_error_and_the_study_goes_on(tmp_path, monkeypatch):
     monkeypatch.setenv("TWINCELL_TUNE_CRASH_AT", "2")
     summary = tune(TuneConfig(**SYNTH, trials=9), tmp_path / "s.journal", trial_fn=synthetic_trial)
@@ -248,6 +259,9 @@ def test_cli_tune_json_and_errors(tmp_path):
     assert set(data["trials"][0]["params"]) == {"D_T", "D_F", "D_S"}
     assert set(data["trials"][0]["metrics"]) >= {"success_rate", "overtime_rate", "collision_rate", "tasks"}
     assert data["best"]["number"] == 0
+    shown = subprocess.run([sys.executable, "-m", "twincell.cli", "tune", "--show", str(storage), "--json"], cwd=REPO,
+                           capture_output=True, text=True, timeout=60)
+    assert json.loads(shown.stdout.strip().splitlines()[-1])["trials"] == data["trials"]
     bad = subprocess.run([*cmd[:-1], "--steps-per-trial", "2000"], cwd=REPO, capture_output=True, text=True,
                          timeout=60)
     assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0 and "steps 1000" in bad.stderr
