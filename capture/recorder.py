@@ -142,8 +142,9 @@ class Recorder:
         self._classes: dict[str, type | None] = {}
         self._stats_prefix = topic_key(bus.config.cell, "stats/")
         self._patterns = [topic_key(bus.config.cell, t) for t in config.topics]
-        # subscribe before anything slow so nothing published after the token is visible is missed
-        self._subs = [bus.subscribe(t) for t in config.topics]
+        self._sub = bus.subscribe(*config.topics)
+        # the publishers' NodeStats are needed for the accounting even when they are not recorded
+        self._side = None if self._matches(self._stats_prefix + "x") else bus.subscribe("stats/**")
         self._writer = LogWriter(config.output, metadata=config.metadata, attachments=config.load_attachments(),
                                  info={"cell": bus.config.cell, "topics": json.dumps(list(config.topics))},
                                  chunk_size_mb=config.chunk_size_mb, chunk_interval_s=config.chunk_interval_s,
@@ -151,6 +152,7 @@ class Recorder:
                                  compression=config.compression, counts=self._counts_dicts)
         self._t0: float | None = None
         self._t1: float | None = None
+        bus.announce()      # the liveliness token, now that the subscriptions are in place
 
     # -- accounting
     def _matches(self, key: str) -> bool:
@@ -162,7 +164,7 @@ class Recorder:
         """Per-topic counts as of now."""
         out: dict[str, TopicAccount] = {}
         for key, c in list(self.bus.counts.items()):
-            if c.received or c.lost:
+            if (c.received or c.lost) and self._matches(key):
                 out[key] = TopicAccount(received=c.received, lost=c.lost)
         for key, n in self._published.items():
             if key not in out and self._matches(key):
@@ -209,14 +211,13 @@ class Recorder:
         self._t1 = time.monotonic()
 
     def _next(self, timeout: float):
-        if len(self._subs) == 1:
-            return self._subs[0].get(timeout)
-        for sub in self._subs:
-            s = sub.get(0)
-            if s is not None:
-                return s
-        time.sleep(min(timeout, 0.005))
-        return None
+        if self._side is not None:
+            for sample in self._side.drain():
+                try:
+                    self._on_node_stats(sample.payload)
+                except Exception:  # a malformed NodeStats we do not record: nothing to count it against
+                    pass
+        return self._sub.get(timeout)
 
     def run(self, stop: threading.Event | Callable[[], bool]) -> RecordSummary:
         stopped = stop.is_set if isinstance(stop, threading.Event) else stop
@@ -235,11 +236,12 @@ class Recorder:
                     self._handle(sample)
                     quiet_until = time.monotonic() + 0.2
         finally:
-            for sub in self._subs:
-                sub.close()
-            for sub in self._subs:
-                for sample in sub.drain():
-                    self._handle(sample)
+            for sub in (self._sub, self._side):
+                if sub is not None:
+                    sub.close()
+            self._next(0)
+            for sample in self._sub.drain():
+                self._handle(sample)
             return self.close()
 
     def close(self) -> RecordSummary:

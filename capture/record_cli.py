@@ -1,0 +1,82 @@
+"""The ``record`` and ``recover`` verbs.
+
+Examples::
+
+    twincell record -o run.mcap --cell cell0 --connect tcp/127.0.0.1:7447        # until Ctrl-C
+    twincell record -o run.mcap --topics 'camera/**' robot/state --split-size 512 --json
+    twincell record -o run.mcap --split-duration 60                               # run_000.mcap, run_001.mcap, …
+    twincell recover broken.mcap -o fixed.mcap --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+__all__ = ["add_record_parsers", "cmd_record", "cmd_recover"]
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from capture.bus import BusConfig
+    from capture.recorder import RecorderConfig, record
+    from twincell.errors import ConfigError
+
+    if not args.connect and not args.listen:
+        raise ConfigError("say where the cell is: --connect tcp/HOST:PORT (an endpoint the cell listens on), "
+                          "or --listen tcp/HOST:PORT for the cell's nodes to connect to")
+    bus = BusConfig(cell=args.cell, listen=tuple(args.listen or ()) if not args.client else (),
+                    connect=tuple(args.connect or ()), mode="client" if args.client else "peer")
+    config = RecorderConfig(output=args.output, topics=tuple(args.topics), split_size_mb=args.split_size,
+                            split_duration_s=args.split_duration)
+    ready = None if args.json else (lambda: print(f"recording twincell/{args.cell}/{' '.join(args.topics)} to "
+                                                  f"{args.output}; Ctrl-C to stop", file=sys.stderr, flush=True))
+    summary = record(config, bus, on_ready=ready)
+    if args.json:
+        print(json.dumps(summary.to_dict()))
+        return 0
+    print(f"{summary.messages} messages, {summary.bytes / 1e6:.1f} MB in {summary.duration_s:.1f} s "
+          f"({summary.mb_per_s:.1f} MB/s); lost {summary.lost}, malformed {summary.malformed}")
+    print(f"{'topic':<44}{'received':>10}{'lost':>7}{'malformed':>11}{'published':>11}")
+    for topic, row in summary.topics.items():
+        published = "-" if row["published"] is None else row["published"]
+        print(f"{topic:<44}{row['received']:>10}{row['lost']:>7}{row['malformed']:>11}{published:>11}")
+    print("log: " + ", ".join(summary.files))
+    return 0
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from capture.logfile import recover
+
+    report = recover(args.broken, args.output)
+    if args.json:
+        print(json.dumps(report.to_dict()))
+        return 0
+    where = "no damage found" if report.damage_offset is None else f"damage begins at byte {report.damage_offset}"
+    print(f"{report.source}: {where}; recovered {report.messages} messages from {report.chunks} chunks "
+          f"({report.damaged_chunks} damaged chunks dropped, {report.orphan_messages} messages without a channel)")
+    for line in report.damage:
+        print(f"  {line}")
+    print(f"wrote {report.output}")
+    return 0
+
+
+def add_record_parsers(sub: argparse._SubParsersAction) -> None:
+    """Register ``record`` and ``recover`` on the twincell command's subparsers."""
+    p = sub.add_parser("record", help="record a running cell's bus to MCAP until Ctrl-C")
+    p.add_argument("-o", "--output", required=True, help="log path (split: out_000.mcap, out_001.mcap, …)")
+    p.add_argument("--cell", default="cell0", help="cell name: records twincell/<cell>/… (default cell0)")
+    p.add_argument("--connect", action="append", help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--listen", action="append", help="endpoint to listen on (repeatable; default none)")
+    p.add_argument("--client", action="store_true", help="client mode: connect through a Zenoh router")
+    p.add_argument("--topics", nargs="+", default=["**"], help="topic patterns under twincell/<cell>/ (default **)")
+    p.add_argument("--split-size", type=float, metavar="MB", help="start a new file after this many MB")
+    p.add_argument("--split-duration", type=float, metavar="S", help="start a new file after this many seconds")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("recover", help="rebuild a damaged or truncated log from its complete chunks")
+    p.add_argument("broken", help="the damaged log")
+    p.add_argument("-o", "--output", required=True, help="where to write the rebuilt log")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_recover)
