@@ -188,9 +188,10 @@ def test_sigkill_leaves_readable_chunks_and_recover_rebuilds(tmp_path, capsys):
     pub = start_publisher(port, n=4000, rate_hz=400, images=40)
     try:
         deadline = time.monotonic() + 20
-        while time.monotonic() < deadline and out.stat().st_size < 200_000:   # a few chunks are down
-            time.sleep(0.1)
-        time.sleep(0.5)
+        while time.monotonic() < deadline and sum(1 for _ in LogReader(out, strict=False).messages()) < 300:
+            time.sleep(0.2)                      # wait until a few chunks are down, then kill mid-stream
+        time.sleep(0.3)
+        assert pub.poll() is None, "the publisher should still be publishing"
         stop(recorder, signal.SIGKILL)
     finally:
         stop(pub)
