@@ -19,7 +19,7 @@ import numpy as np
 
 from capture.perception.camera import CameraFrame
 from capture.perception.fit import (Views, fit_model, fit_plate, label_score, model_sdf, plate_view, point_cloud, refine,
-                                    view_scores)
+                                    refine_projective, view_scores)
 from capture.perception.models import MODELS, ObjectModel
 from twincell.errors import ConfigError
 
@@ -39,7 +39,8 @@ class PerceptionConfig:
     unknown; ``voxel``: grid (m) on which a mask's cloud is thinned (0: not thinned); ``max_points``: at
     most this many points per mask are used by the fit; ``n_yaw``: yaw hypotheses of the global
     search per symmetry period; ``top_k``: view scores averaged for the label; ``min_score``: a mask whose
-    best label score is lower is an unknown object; ``sigma0``/``sigma2``: the depth noise the tolerances
+    best label score is lower is an unknown object; ``give_up``: a model whose best hypothesis after
+    the global search scores less than ``give_up * min_score`` is not refined further; ``sigma0``/``sigma2``: the depth noise the tolerances
     assume; ``silhouette``/``max_outline``: refine targets on their outline rays (how many per side)."""
 
     width: int = 640
@@ -55,6 +56,7 @@ class PerceptionConfig:
     n_yaw: int = 12
     top_k: int = 10
     min_score: float = 0.7
+    give_up: float = 0.5
     sigma0: float = 0.001
     sigma2: float = 0.002
     silhouette: bool = True
@@ -73,6 +75,8 @@ class PerceptionConfig:
             raise ConfigError(f"workspace must be (xmin < xmax, ymin < ymax, zmax > clearance), got {self.workspace}")
         if not 0.0 < self.min_score < 1.0:
             raise ConfigError(f"min_score must lie in (0, 1), got {self.min_score}")
+        if not 0.0 <= self.give_up <= 1.0:
+            raise ConfigError(f"give_up must lie in [0, 1], got {self.give_up}")
         if self.top_k < 1 or self.n_yaw < 1 or self.min_pixels < 1 or self.max_points < 20 or self.max_outline < 5:
             raise ConfigError("top_k, n_yaw and min_pixels must be >= 1, max_points >= 20 and max_outline >= 5")
         if self.table_clearance <= 0 or self.depth_edge <= 0 or self.sigma0 < 0 or self.sigma2 < 0 or self.voxel < 0:
@@ -163,11 +167,12 @@ def _check(frame: CameraFrame, config: PerceptionConfig) -> str | None:
     return None
 
 
-_RAY_CACHE: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+_RAY_CACHE: dict[bytes, tuple[np.ndarray, tuple]] = {}
 
 
-def _world_rays(k: np.ndarray, pose: np.ndarray, hgt: int, wid: int) -> np.ndarray:
-    """(H,W,3) float32 world directions of the pixels' rays, scaled so that depth times ray is the offset.
+def _world_rays(k: np.ndarray, pose: np.ndarray, hgt: int, wid: int) -> tuple[np.ndarray, tuple]:
+    """(H,W,3) float32 world directions of the pixels' rays, scaled so that depth times ray is the offset,
+    and the same as three contiguous (H,W) planes.
     Cached per camera (a small, bounded cache of derived constants: the result does not depend on it)."""
     key = k.tobytes() + pose[:3, :3].tobytes() + bytes([hgt % 256, hgt // 256, wid % 256, wid // 256])
     rays = _RAY_CACHE.get(key)
@@ -177,48 +182,47 @@ def _world_rays(k: np.ndarray, pose: np.ndarray, hgt: int, wid: int) -> np.ndarr
         rays = (cam @ pose[:3, :3].T).astype(np.float32)
         if len(_RAY_CACHE) > 8:
             _RAY_CACHE.clear()
-        _RAY_CACHE[key] = (rays, np.ascontiguousarray(rays[..., 2]))
-        rays = _RAY_CACHE[key]
+        _RAY_CACHE[key] = rays = (rays, tuple(np.ascontiguousarray(rays[..., i]) for i in range(3)))
     return rays
 
 
 _BOX_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
 
 
-def _exclude(keep: np.ndarray, depth: np.ndarray, rays: np.ndarray, pose: np.ndarray, k: np.ndarray,
-             boxes) -> np.ndarray:
+def _exclude(keep: np.ndarray, depth: np.ndarray, pose: np.ndarray, k: np.ndarray, boxes) -> np.ndarray:
     """Pixels of ``keep`` whose world point lies inside one of the (pose 4x4, half extents) boxes. Each box
-    is tested only on the pixels inside its projected outline (the convex hull of its corners)."""
+    is tested on the image rectangle its corners project to: a pixel's point in the box's frame is an affine
+    function of its depth and of (u, v), so the test is a few operations on that rectangle."""
     hgt, wid = keep.shape
-    eye, r_cw = pose[:3, 3], pose[:3, :3].T
+    eye, r_wc = pose[:3, 3], pose[:3, :3]
     inside = np.zeros((hgt, wid), bool)
     for box_pose, half in boxes:
         box_pose, half = np.asarray(box_pose, float), np.asarray(half, float)
         corners = box_pose[:3, 3] + (_BOX_SIGNS * half) @ box_pose[:3, :3].T
-        pc = (corners - eye) @ r_cw.T
+        pc = (corners - eye) @ r_wc
         if (pc[:, 2] <= 1e-3).any():  # reaches behind the camera: test the whole image
-            x0, y0, x1, y1, poly = 0, 0, wid, hgt, None
+            x0, y0, x1, y1 = 0, 0, wid, hgt
         else:
-            uv = np.column_stack([k[0, 0] * pc[:, 0] / pc[:, 2] + k[0, 2], k[1, 1] * pc[:, 1] / pc[:, 2] + k[1, 2]])
-            x0, y0 = (np.floor(uv.min(axis=0)) - 2).astype(int)
-            x1, y1 = (np.ceil(uv.max(axis=0)) + 3).astype(int)
-            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, wid), min(y1, hgt)
+            u = k[0, 0] * pc[:, 0] / pc[:, 2] + k[0, 2]
+            v = k[1, 1] * pc[:, 1] / pc[:, 2] + k[1, 2]
+            x0, x1 = max(int(np.floor(u.min())) - 1, 0), min(int(np.ceil(u.max())) + 2, wid)
+            y0, y1 = max(int(np.floor(v.min())) - 1, 0), min(int(np.ceil(v.max())) + 2, hgt)
             if x0 >= x1 or y0 >= y1:
                 continue
-            poly = np.zeros((y1 - y0, x1 - x0), np.uint8)
-            hull = cv2.convexHull(np.round(uv - (x0, y0)).astype(np.int32))
-            cv2.fillConvexPoly(poly, hull, 1)
-            cv2.polylines(poly, [hull], True, 1, thickness=3)  # a pixel of slack all round
-        sub = keep[y0:y1, x0:x1] if poly is None else keep[y0:y1, x0:x1] & poly.view(bool)
-        vv, uu = np.nonzero(sub)
-        if not len(vv):
+        sub = keep[y0:y1, x0:x1]
+        if not sub.any():
             continue
-        vv += y0
-        uu += x0
-        p = depth[vv, uu, None].astype(np.float64) * rays[vv, uu] + eye
-        q = (p - box_pose[:3, 3]) @ box_pose[:3, :3]
-        hit = np.all(np.abs(q) <= half, axis=1)
-        inside[vv[hit], uu[hit]] = True
+        # q = R_b^T (eye + d * R_c [(u - cx)/fx, (v - cy)/fy, 1] - c_b) = a + d * (m0 xu + m1 yv + m2)
+        m = (box_pose[:3, :3].T @ r_wc).astype(np.float32)
+        a = box_pose[:3, :3].T @ (eye - box_pose[:3, 3])
+        xu = ((np.arange(x0, x1) - k[0, 2]) / k[0, 0]).astype(np.float32)[None, :]
+        yv = ((np.arange(y0, y1) - k[1, 2]) / k[1, 1]).astype(np.float32)[:, None]
+        d = depth[y0:y1, x0:x1]
+        hit = sub.copy()
+        for i in range(3):
+            qi = d * (m[i, 0] * xu + (m[i, 1] * yv + m[i, 2])) + np.float32(a[i])
+            hit &= np.abs(qi) <= half[i]
+        inside[y0:y1, x0:x1] |= hit
     return inside
 
 
@@ -262,18 +266,16 @@ def _masks(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> _Scen
     depth[~valid] = 0.0
     k, pose = np.asarray(frame.intrinsics, float), np.asarray(frame.camera_pose, float)
     hgt, wid = depth.shape
-    rays, ray_z = _world_rays(k, pose, hgt, wid)
+    rays, planes = _world_rays(k, pose, hgt, wid)
     x0, x1, y0, y1, z1 = config.workspace
-    # Height first (one plane): most of the image is table. Then x and y of what stands above it.
-    wz = depth * ray_z + np.float32(pose[2, 3])
+    eye = pose[:3, 3].astype(np.float32)
+    wz = depth * planes[2] + eye[2]
     keep = valid & (wz > config.table_clearance) & (wz < z1)
-    kv, ku = np.nonzero(keep)
-    d = depth[kv, ku]
-    wx = d * rays[kv, ku, 0] + np.float32(pose[0, 3])
-    wy = d * rays[kv, ku, 1] + np.float32(pose[1, 3])
-    out = ~((wx > x0) & (wx < x1) & (wy > y0) & (wy < y1))
-    keep[kv[out], ku[out]] = False
-    hidden = _exclude(keep, depth, rays, pose, k, exclude_boxes) if exclude_boxes else None
+    wx = depth * planes[0] + eye[0]
+    keep &= (wx > x0) & (wx < x1)
+    wy = depth * planes[1] + eye[1]
+    keep &= (wy > y0) & (wy < y1)
+    hidden = _exclude(keep, depth, pose, k, exclude_boxes) if exclude_boxes else None
     if hidden is not None:
         keep &= ~hidden
     rows, cols = np.nonzero(keep.any(axis=1))[0], np.nonzero(keep.any(axis=0))[0]
@@ -347,12 +349,15 @@ def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> Pe
         if not mask.any():
             continue
         bridged = mask | occluder if cname != "white" and occluder.any() else mask
-        count, labels, stats, _ = cv2.connectedComponentsWithStats(bridged, connectivity=8)
+        bx, by, bw, bh = cv2.boundingRect(bridged)  # the class's pixels: labelled on their own box
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(bridged[by:by + bh, bx:bx + bw], connectivity=8)
+        stats[:, 0] += bx
+        stats[:, 1] += by
         for comp in range(1, count):
             x, y, w, h = stats[comp, :4]
             if stats[comp, cv2.CC_STAT_AREA] < config.min_pixels:
                 continue
-            sub = (labels[y:y + h, x:x + w] == comp)
+            sub = (labels[y - by:y - by + h, x - bx:x - bx + w] == comp)
             if bridged is not mask:
                 sub &= mask[y:y + h, x:x + w].view(bool)
             pv, pu = np.nonzero(sub)
@@ -364,6 +369,10 @@ def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> Pe
             pv_d, pu_d = pv[has], pu[has]
             if len(pv_d) < 20:
                 continue
+            stride = int(np.sqrt(len(pv_d) / (6 * config.max_points))) if config.voxel > 0 else 0
+            if stride > 1:  # a big mask: every stride-th pixel each way is still several per voxel
+                on_grid = (pv_d % stride == 0) & (pu_d % stride == 0)
+                pv_d, pu_d = pv_d[on_grid], pu_d[on_grid]
             pts = scene.depth[pv_d, pu_d, None].astype(np.float64) * scene.rays[pv_d, pu_d] + pose[:3, 3]
             sel, cloud = _cloud(pts, config)
             if len(sel) < 20:
@@ -392,9 +401,14 @@ def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> Pe
                     s = label_score(model, theta, [], sel[:300], tol[:300], views, config.top_k)
                     fits[model.label], scores[model.label] = theta, s
                 else:
-                    theta, hyp, agreement = fit_model(model, sel, tol, views, config.n_yaw, config.top_k, outline, cloud)
+                    theta, hyp, agreement = fit_model(model, sel, tol, views, config.n_yaw, config.top_k, outline, cloud,
+                                                      give_up=config.give_up * config.min_score)
                     fits[model.label] = theta
-                    scores[model.label] = label_score(model, theta, hyp, sel[:300], tol[:300], views, config.top_k) * agreement
+                    if agreement is None:  # not this object: the search's own scores say how far off
+                        scores[model.label] = float(np.sort(hyp)[::-1][:config.top_k].mean())
+                    else:
+                        scores[model.label] = label_score(model, theta, hyp, sel[:300], tol[:300], views,
+                                                          config.top_k) * agreement
             _prefer_compact_plate(scores, plates)
             best = max(scores, key=scores.get) if scores else None
             if best is not None and scores[best] >= config.min_score:
@@ -519,7 +533,8 @@ def _mount_levers(found: list[tuple], views: Views) -> None:
     theta[:, 3] = base[3]
     theta[:, :2] = base[:2]  # the pivot stands over the base's centre
     theta[:, 4] = [abs(lever[4]), -abs(lever[4])]
-    theta = refine(fixed, pts, theta, 6, delta=0.002, cutoff=0.01)
+    theta = refine(fixed, pts, theta, 3, delta=0.002, cutoff=0.01)
+    theta = refine_projective(fixed, pts, views.eye, theta, 3)
     score, _, _ = view_scores(fixed, theta, pts[:300], tol[:300], views)
     refined = theta[int(np.argmax(score))]
     found[i] = (found[i][0], refined, *found[i][2:])

@@ -15,7 +15,7 @@ import numpy as np
 from capture.perception.models import ObjectModel, rot_y, rot_z
 from twincell.errors import DependencyNotInstalled
 
-__all__ = ["model_sdf", "refine", "view_scores", "fit_model", "fit_plate", "plate_view", "PlateView", "Views", "Silhouette", "open3d",
+__all__ = ["model_sdf", "refine", "view_scores", "fit_model", "model_sdf_jac", "model_raycast", "refine_projective", "fit_plate", "plate_view", "PlateView", "Views", "Silhouette", "open3d",
            "point_cloud", "model_cloud", "icp_refine"]
 
 
@@ -51,9 +51,11 @@ def model_cloud(model: ObjectModel, spacing: float = 0.0015, limit: int = 2500):
             a, b, c = part.size if part.shape == "box" else (part.size[0], part.size[0], part.size[1])
             area += 8 * (a * b + b * c + a * c) if part.shape == "box" else 2 * math.pi * a * (a + 2 * c)
         spacing = max(spacing, math.sqrt(area / limit))
-        pts, nrm = zip(*(_sample_part(part, spacing) for part in model.parts))
-        cloud = point_cloud(np.concatenate(pts))
-        cloud.normals = open3d().utility.Vector3dVector(np.concatenate(nrm))
+        pts, nrm = (np.concatenate(a) for a in zip(*(_sample_part(part, spacing) for part in model.parts)))
+        # Only the outer surface: where two parts overlap (the bicylinder's waist), their inner walls go.
+        outer = model_sdf(model, pts, np.zeros((1, 5)))[0] > -1e-4
+        cloud = point_cloud(pts[outer])
+        cloud.normals = open3d().utility.Vector3dVector(nrm[outer])
         _MODEL_CLOUDS[model.label] = cloud
     return cloud
 
@@ -143,6 +145,178 @@ def model_sdf(model: ObjectModel, points: np.ndarray, theta: np.ndarray) -> np.n
     return best
 
 
+def model_sdf_jac(model: ObjectModel, points: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance (B, N) as ``model_sdf`` and its exact derivatives (B, N, 5) with respect to the five
+    parameters (x, y, z, yaw, joint), from the gradient of the nearest part's distance field."""
+    c, s = np.cos(theta[:, 3:4]), np.sin(theta[:, 3:4])
+    dx = points[None, :, 0] - theta[:, 0:1]
+    dy = points[None, :, 1] - theta[:, 1:2]
+    qx = c * dx + s * dy
+    qy = c * dy - s * dx
+    qz = np.broadcast_to(points[None, :, 2] - theta[:, 2:3], qx.shape)
+    best = grad = None
+    joint_d = None
+    for part in model.parts:
+        if part.tilted:  # a = R_y(joint)^T q
+            cj, sj = np.cos(theta[:, 4:5]), np.sin(theta[:, 4:5])
+            ax, ay, az = cj * qx - sj * qz, qy, sj * qx + cj * qz
+        else:
+            ax, ay, az = qx, qy, qz
+        cx, cy, cz = part.center
+        if part.shape == "box":
+            hx, hy, hz = part.size
+            sx, sy, sz = np.sign(ax - cx), np.sign(ay - cy), np.sign(az - cz)
+            ex, ey, ez = np.abs(ax - cx) - hx, np.abs(ay - cy) - hy, np.abs(az - cz) - hz
+            ox, oy, oz = np.maximum(ex, 0.0), np.maximum(ey, 0.0), np.maximum(ez, 0.0)
+            out_len = np.sqrt(ox * ox + oy * oy + oz * oz)
+            inner = np.maximum(np.maximum(ex, ey), ez)
+            sd = out_len + np.minimum(inner, 0.0)
+            outside = out_len > 0
+            inv = 1.0 / np.maximum(out_len, 1e-12)
+            ix, iy = (ex >= ey) & (ex >= ez), (ey > ex) & (ey >= ez)
+            gx = sx * np.where(outside, ox * inv, ix)
+            gy = sy * np.where(outside, oy * inv, iy)
+            gz = sz * np.where(outside, oz * inv, ~ix & ~iy)
+        else:
+            rx, ry = ax - cx, ay - cy
+            rad = np.hypot(rx, ry)
+            nx, ny = rx / np.maximum(rad, 1e-12), ry / np.maximum(rad, 1e-12)
+            sz = np.sign(az - cz)
+            dr, dz = rad - part.size[0], np.abs(az - cz) - part.size[1]
+            pr, pz = np.maximum(dr, 0.0), np.maximum(dz, 0.0)
+            out_len = np.hypot(pr, pz)
+            sd = np.minimum(np.maximum(dr, dz), 0.0) + out_len
+            outside = out_len > 0
+            inv = 1.0 / np.maximum(out_len, 1e-12)
+            radial = np.where(outside, pr * inv, dr >= dz)
+            gx, gy = nx * radial, ny * radial
+            gz = sz * np.where(outside, pz * inv, dr < dz)
+        if part.tilted:  # back to the object frame (G = R_y g); d a / d joint = (-az, 0, ax)
+            jd = -gx * az + gz * ax
+            gx, gz = cj * gx + sj * gz, cj * gz - sj * gx
+        else:
+            jd = np.zeros_like(sd)
+        if best is None:
+            best, grad, joint_d = sd, [gx, gy, gz], jd
+        else:
+            nearer = sd < best
+            best = np.where(nearer, sd, best)
+            grad = [np.where(nearer, new, old) for new, old in zip((gx, gy, gz), grad)]
+            joint_d = np.where(nearer, jd, joint_d)
+    gx, gy, gz = grad
+    # q = R_z(yaw)^T (p - t): dq/dt = -R_z^T, dq/dyaw = (qy, -qx, 0)
+    jac = np.stack([-(c * gx - s * gy), -(s * gx + c * gy), -gz, gx * qy - gy * qx, joint_d], axis=-1)
+    return best, jac
+
+
+def model_raycast(model: ObjectModel, eye: np.ndarray, dirs: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where the rays ``eye + t * dirs`` (dirs (N,3) unit) first enter the model at each of the B parameter
+    rows: (t (B, N), inf where a ray misses; |cos| of the angle between the ray and the surface normal there)."""
+    c, s = np.cos(theta[:, 3:4]), np.sin(theta[:, 3:4])
+    ex, ey, ez = eye[0] - theta[:, 0:1], eye[1] - theta[:, 1:2], eye[2] - theta[:, 2:3]  # (B,1)
+    dx, dy, dz = dirs[None, :, 0], dirs[None, :, 1], dirs[None, :, 2]
+    ox, oy, oz = c * ex + s * ey, c * ey - s * ex, ez + 0 * c  # origin in the object frame (B,1)
+    vx, vy, vz = c * dx + s * dy, c * dy - s * dx, dz + 0 * c  # directions in the object frame (B,N)
+    best = np.full(np.broadcast_shapes(vx.shape, ox.shape), np.inf)
+    cos = np.ones_like(best)
+    for part in model.parts:
+        if part.tilted:
+            cj, sj = np.cos(theta[:, 4:5]), np.sin(theta[:, 4:5])
+            ax, ay, az = cj * ox - sj * oz, oy, sj * ox + cj * oz
+            wx, wy, wz = cj * vx - sj * vz, vy, sj * vx + cj * vz
+        else:
+            ax, ay, az, wx, wy, wz = ox, oy, oz, vx, vy, vz
+        ax, ay, az = ax - part.center[0], ay - part.center[1], az - part.center[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            if part.shape == "box":
+                lo, hi, cos_in = None, None, None
+                for o, w, h in ((ax, wx, part.size[0]), (ay, wy, part.size[1]), (az, wz, part.size[2])):
+                    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
+                    t1, t2 = (-h - o) / w, (h - o) / w
+                    near, far = np.minimum(t1, t2), np.maximum(t1, t2)
+                    if lo is None:
+                        lo, hi, cos_in = near, far, np.abs(w)
+                    else:
+                        cos_in = np.where(near > lo, np.abs(w), cos_in)
+                        lo, hi = np.maximum(lo, near), np.minimum(hi, far)
+            else:
+                r, h = part.size[0], part.size[1]
+                qa = wx * wx + wy * wy
+                qb = 2 * (ax * wx + ay * wy)
+                qc = ax * ax + ay * ay - r * r
+                disc = qb * qb - 4 * qa * qc
+                root = np.sqrt(np.maximum(disc, 0.0))
+                qa = np.maximum(qa, 1e-12)
+                s1, s2 = (-qb - root) / (2 * qa), (-qb + root) / (2 * qa)
+                s1, s2 = np.where(disc > 0, s1, np.inf), np.where(disc > 0, s2, -np.inf)
+                wz_ = np.where(np.abs(wz) < 1e-12, 1e-12, wz)
+                t1, t2 = (-h - az) / wz_, (h - az) / wz_
+                near, far = np.minimum(t1, t2), np.maximum(t1, t2)
+                side = s1 > near
+                lo, hi = np.maximum(s1, near), np.minimum(s2, far)
+                hx, hy = ax + s1 * wx, ay + s1 * wy
+                cos_side = np.abs(hx * wx + hy * wy) / r
+                cos_in = np.where(side, cos_side, np.abs(wz))
+        hit = (hi >= lo) & (lo > 0)
+        t = np.where(hit, lo, np.inf)
+        nearer = t < best
+        best = np.where(nearer, t, best)
+        cos = np.where(nearer, cos_in, cos)
+    return best, cos
+
+
+def refine_projective(model: ObjectModel, points: np.ndarray, eye: np.ndarray, theta: np.ndarray, iterations: int,
+                      delta: float = 0.002, cutoff: float = 0.008, silhouette: Silhouette | None = None) -> np.ndarray:
+    """Robust Gauss-Newton over projective residuals: each point against the model surface along its own
+    camera ray (the depth noise's direction), projected on the surface normal, plus the outline's rays.
+    Unlike the nearest-surface distance, a point that the depth noise pushed off an edge keeps its own
+    surface: no bias toward the far side. Points whose ray misses the model do not count."""
+    theta = theta.copy()
+    free = model.free_index
+    nf = len(free)
+    offset = points - eye
+    t_obs = np.linalg.norm(offset, axis=1)
+    dirs = offset / t_obs[:, None]
+    h = 1e-5
+    lo, hi = model.joint_range
+    for _ in range(iterations):
+        stack = np.repeat(theta[None], nf + 1, axis=0)
+        for k, idx in enumerate(free):
+            stack[k + 1, :, idx] += h
+        flat = stack.reshape(-1, 5)
+        t_model, cos = model_raycast(model, eye, dirs, flat)
+        r_all = (t_obs[None] - t_model).reshape(nf + 1, len(theta), -1)  # along the ray
+        ok = np.all(np.isfinite(r_all), axis=0)  # rays that hit the model at every probe
+        # on the normal (the same cosine for every probe, so that the Jacobian is that of the ray residual)
+        r_all = np.where(ok[None], r_all, 0.0) * cos.reshape(nf + 1, len(theta), -1)[0][None]
+        r = r_all[0]
+        jac = np.moveaxis((r_all[1:] - r) / h, 0, -1)
+        if silhouette is not None:
+            rs, js = silhouette.residuals_jac(model, theta)
+            r = np.concatenate([r, silhouette.weight * rs], axis=1)
+            jac = np.concatenate([jac, silhouette.weight * js[..., free]], axis=1)
+            ok = np.concatenate([ok, np.ones(rs.shape, bool)], axis=1)
+        a = np.abs(r)
+        w = np.where(a < delta, 1.0, delta / np.maximum(a, 1e-12)) * (a < cutoff) * ok
+        jw = jac * w[..., None]
+        lhs = np.matmul(jw.transpose(0, 2, 1), jac) + 1e-6 * np.eye(nf)
+        rhs = -np.matmul(jw.transpose(0, 2, 1), r[..., None])[..., 0]
+        step = np.linalg.solve(lhs, rhs[..., None])[..., 0]
+        lin = [i for i, idx in enumerate(free) if idx < 3]
+        ang = [i for i, idx in enumerate(free) if idx >= 3]
+        if lin:
+            n = np.linalg.norm(step[:, lin], axis=1, keepdims=True)
+            step[:, lin] *= np.minimum(1.0, 0.005 / np.maximum(n, 1e-12))
+        if ang:
+            step[:, ang] = np.clip(step[:, ang], -0.1, 0.1)
+        theta[:, free] += step
+        if "joint" in model.free:
+            theta[:, 4] = np.clip(theta[:, 4], lo, hi)
+        if "z" in model.free:
+            theta[:, 2] = np.clip(theta[:, 2], *model.z_range)
+    return theta
+
+
 class Silhouette:
     """Rays of a mask's outline: ``inside`` rays (the mask's border pixels) must hit the model, ``outside``
     rays (background just beyond it) must miss it. Each ray is sampled at ``depths`` (rays, S)."""
@@ -161,6 +335,19 @@ class Silhouette:
         """Share of the outline's rays that agree with the model at ``theta`` (hit inside, miss outside)."""
         return float((self.residuals(model, theta[None])[0] < tol).mean())
 
+    def residuals_jac(self, model: ObjectModel, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``residuals`` and their derivatives (B, rays, 5) (those of each ray's nearest sample)."""
+        sd, jac = model_sdf_jac(model, self.points, theta)
+        b = len(theta)
+        sd = sd.reshape(b, *self.shape)
+        nearest = np.argmin(sd, axis=2)
+        m = np.take_along_axis(sd, nearest[..., None], axis=2)[..., 0]
+        jac = np.take_along_axis(jac.reshape(b, *self.shape, 5), nearest[..., None, None], axis=2)[:, :, 0]
+        hit, cut = m[:, :self.n_in] > 0, m[:, self.n_in:] < 0
+        r = np.concatenate([np.where(hit, m[:, :self.n_in], 0.0), np.where(cut, -m[:, self.n_in:], 0.0)], axis=1)
+        j = np.concatenate([jac[:, :self.n_in] * hit[..., None], -jac[:, self.n_in:] * cut[..., None]], axis=1)
+        return r, j
+
     def residuals(self, model: ObjectModel, theta: np.ndarray) -> np.ndarray:
         """(B, rays): how far an inside ray misses the model, how deep an outside ray cuts into it."""
         m = model_sdf(model, self.points, theta).reshape(len(theta), *self.shape).min(axis=2)
@@ -174,20 +361,14 @@ def refine(model: ObjectModel, points: np.ndarray, theta: np.ndarray, iterations
     theta = theta.copy()
     free = model.free_index
     nf = len(free)
-    h = 1e-4
     lo, hi = model.joint_range
     for _ in range(iterations):
-        b = len(theta)
-        stack = np.repeat(theta[None], nf + 1, axis=0)  # (nf+1, B, 5)
-        for k, idx in enumerate(free):
-            stack[k + 1, :, idx] += h
-        flat = stack.reshape(-1, 5)
-        r_all = model_sdf(model, points, flat)
+        r, jac = model_sdf_jac(model, points, theta)
         if silhouette is not None:
-            r_all = np.concatenate([r_all, silhouette.weight * silhouette.residuals(model, flat)], axis=1)
-        r_all = r_all.reshape(nf + 1, b, -1)
-        r = r_all[0]
-        jac = np.moveaxis((r_all[1:] - r) / h, 0, -1)  # (B, N, nf)
+            rs, js = silhouette.residuals_jac(model, theta)
+            r = np.concatenate([r, silhouette.weight * rs], axis=1)
+            jac = np.concatenate([jac, silhouette.weight * js], axis=1)
+        jac = jac[..., free]  # (B, N, nf)
         a = np.abs(r)
         w = np.where(a < delta, 1.0, delta / np.maximum(a, 1e-12)) * (a < cutoff)
         jw = jac * w[..., None]
@@ -227,6 +408,20 @@ class Views:
         return 0.001 + 2.0 * (self.sigma0 + self.sigma2 * z * z)
 
 
+_SAMPLE_PARTS: dict[str, tuple] = {}
+
+
+def _sample_parts(model: ObjectModel) -> tuple[np.ndarray, tuple[list[str], np.ndarray]]:
+    """Per surface sample: whether its part is tilted, and its part's colour (names, index per sample)."""
+    out = _SAMPLE_PARTS.get(model.label)
+    if out is None:
+        names = sorted({p.color for p in model.parts})
+        out = (np.array([model.parts[i].tilted for i in model.sample_part], bool),
+               (names, np.array([names.index(model.parts[i].color) for i in model.sample_part])))
+        _SAMPLE_PARTS[model.label] = out
+    return out
+
+
 def view_scores(model: ObjectModel, theta: np.ndarray, points: np.ndarray, point_tol: np.ndarray,
                 views: Views) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per hypothesis: (score, inlier fraction, confirmation). Inliers: segment points within tolerance of
@@ -238,7 +433,7 @@ def view_scores(model: ObjectModel, theta: np.ndarray, points: np.ndarray, point
     s, n = model.samples, model.normals
     sx, sy, sz = s[None, :, 0], s[None, :, 1], s[None, :, 2]
     nx, ny, nz = n[None, :, 0], n[None, :, 1], n[None, :, 2]
-    tilted = np.array([model.parts[i].tilted for i in model.sample_part])
+    tilted, part_color = _sample_parts(model)
     if tilted.any():
         cj, sj = np.cos(theta[:, 4:5]), np.sin(theta[:, 4:5])
         sx, sz = np.where(tilted, cj * sx + sj * sz, sx), np.where(tilted, cj * sz - sj * sx, sz)
@@ -259,7 +454,7 @@ def view_scores(model: ObjectModel, theta: np.ndarray, points: np.ndarray, point
     uc, vc = np.clip(u, 0, w - 1), np.clip(v, 0, h - 1)
     d_obs = views.depth[vc, uc]
     cls = views.classes[vc, uc]
-    part_cls = np.array([views.class_ids[model.parts[i].color] for i in model.sample_part])
+    part_cls = np.array([views.class_ids[c] for c in part_color[0]])[part_color[1]]
     tol = views.tol(z)
     counted = inside & (d_obs > 0) & (d_obs > z - tol)
     confirmed = counted & (np.abs(d_obs - z) < tol) & (cls == part_cls[None])
@@ -296,11 +491,14 @@ def initial_hypotheses(model: ObjectModel, points: np.ndarray, eye: np.ndarray, 
 
 
 def fit_model(model: ObjectModel, points: np.ndarray, point_tol: np.ndarray, views: Views,
-              n_yaw: int = 12, top: int = 10, outline=None, cloud=None) -> tuple[np.ndarray, np.ndarray, float]:
+              n_yaw: int = 12, top: int = 10, outline=None, cloud=None,
+              give_up: float = 0.0) -> tuple[np.ndarray, np.ndarray, float | None]:
     """Global yaw search (batched Gauss-Newton from a grid of hypotheses, scored against the view), then
     Open3D ICP of ``cloud`` (the mask's cloud; the points', if None) to the model from the best one, and for
-    targets a last refinement on the outline's rays. Returns (parameters, scores of the search's refined
-    hypotheses, outline agreement in [0, 1]: 1 without an outline)."""
+    targets a last refinement along the points' own rays and on the outline's rays. Returns (parameters, scores of the search's refined
+    hypotheses, outline agreement in [0, 1]: 1 without an outline). When no refined hypothesis scores
+    ``give_up`` (this is not the object: the refinement cannot make it one), the search's best is returned
+    with agreement None."""
     if model.kind == "fixture":  # context objects: a coarser fit is enough
         points, point_tol = points[:300], point_tol[:300]
     theta = initial_hypotheses(model, points, views.eye, n_yaw)
@@ -313,6 +511,8 @@ def fit_model(model: ObjectModel, points: np.ndarray, point_tol: np.ndarray, vie
     theta = refine(model, points[:200], theta[order], 3, cutoff=0.01)
     score, _, _ = view_scores(model, theta, some, some_tol, views)
     best = int(np.argmax(score))
+    if score[best] < give_up:
+        return theta[best], score, None
     if model.symmetry == 0 or _rigid(model) is None:  # a round cap: ICP's free spin; no rigid body
         final = refine(model, points, theta[best:best + 1], 4, delta=0.002, cutoff=0.008)
     else:
@@ -322,7 +522,7 @@ def fit_model(model: ObjectModel, points: np.ndarray, point_tol: np.ndarray, vie
         radius = float(np.linalg.norm(model.samples, axis=1).max()) + 0.004
         centre = model.pose_matrix(final[0])[:3, 3]
         sil = Silhouette(views.eye, outline[0], outline[1], centre, radius, weight=SILHOUETTE_WEIGHT)
-        final = refine(model, points, final, 3, delta=0.002, cutoff=0.008, silhouette=sil)
+        final = refine_projective(model, points, views.eye, final, 3, silhouette=sil)
         agreement = sil.agreement(model, final[0])  # the outline must fit too: shape, not just surface
     return final[0], score, agreement
 
