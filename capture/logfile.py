@@ -159,9 +159,10 @@ def _record(record) -> bytes:
 class _McapFile:
     """A chunked MCAP file writer on mcap's record classes, for the recorder's needs: the zstd level is
     chosen (mcap's Writer fixes level 3, ~100 MB/s on noisy images; level 1 is ~4x faster), a chunk
-    is compressed and written by a worker thread while the next one fills (zstd releases the GIL), and
-    the file is flushed after every chunk. All file writes go through the worker, in order; its
-    queue holds at most two chunks, so a slow disk slows the recorder instead of growing memory."""
+    is compressed by one worker thread and written by another while the next one fills (zstd and file
+    writes release the GIL), and the file is flushed after every chunk. All file writes go through the
+    workers, in order; their queues hold at most two chunks each, so a slow disk slows the recorder
+    instead of growing memory."""
 
     def __init__(self, f, *, compression: str, level: int, profile: str, library: str) -> None:
         self._f = f
@@ -178,11 +179,14 @@ class _McapFile:
         self._reset_chunk()
         self._error: BaseException | None = None
         self._jobs: queue.Queue = queue.Queue(maxsize=2)
-        self._worker = threading.Thread(target=self._work, name="mcap-writer", daemon=True)
+        self._writes: queue.Queue = queue.Queue(maxsize=2)
+        self._worker = threading.Thread(target=self._work, name="mcap-compress", daemon=True)
+        self._file_worker = threading.Thread(target=self._write_loop, name="mcap-write", daemon=True)
         self._worker.start()
+        self._file_worker.start()
         self._put(("raw", MAGIC + _record(Header(profile=profile, library=library)), None))
 
-    # -- the worker: owns the file
+    # -- the workers: one compresses, one owns the file (both release the GIL for the heavy part)
     def _work(self) -> None:
         compressor = None
         if self._compression == "zstd":
@@ -190,36 +194,52 @@ class _McapFile:
 
             compressor = zstandard.ZstdCompressor(level=self._level)
         while True:
-            kind, payload, extra = self._jobs.get()
+            job = self._jobs.get()
+            kind = job[0]
+            if kind == "chunk" and self._error is None:
+                try:
+                    job = ("compressed", *self._compress(job[1], compressor), job[2])
+                except BaseException as exc:  # surfaced to the caller on its next call
+                    self._error = exc
+            self._writes.put(job)
             if kind == "stop":
                 return
-            if self._error is not None:
+
+    def _compress(self, pieces: list, compressor) -> tuple:
+        data = b"".join(pieces)
+        crc = zlib.crc32(data)
+        if self._compression == "zstd":
+            return compressor.compress(data), "zstd", crc
+        if self._compression == "lz4":
+            import lz4.frame
+
+            return lz4.frame.compress(data), "lz4", crc
+        return data, "", crc
+
+    def _write_loop(self) -> None:
+        while True:
+            job = self._writes.get()
+            kind = job[0]
+            if kind == "stop":
+                return
+            if self._error is not None or kind == "chunk":
                 continue
             try:
                 if kind == "raw":
+                    _, payload, extra = job
                     offset = self._f.tell()
                     self._f.write(payload)
                     if extra is not None:
                         extra(offset, len(payload))
                     self._f.flush()
-                elif kind == "chunk":
-                    self._write_chunk(payload, extra, compressor)
+                else:
+                    _, compressed, name, crc, meta = job
+                    self._write_chunk(compressed, name, crc, meta)
             except BaseException as exc:  # surfaced to the caller on its next call
                 self._error = exc
 
-    def _write_chunk(self, pieces: list, meta: tuple, compressor) -> None:
+    def _write_chunk(self, compressed: bytes, name: str, crc: int, meta: tuple) -> None:
         size, indexes, start, end = meta
-        data = b"".join(pieces)
-        crc = zlib.crc32(data)
-        if self._compression == "zstd":
-            compressed, name = compressor.compress(data), "zstd"
-        elif self._compression == "lz4":
-            import lz4.frame
-
-            compressed, name = lz4.frame.compress(data), "lz4"
-        else:
-            compressed, name = data, ""
-        del data
         enc = name.encode()
         body = struct.pack("<QQQI", start, end, size, crc) + struct.pack("<I", len(enc)) + enc \
             + struct.pack("<Q", len(compressed))
@@ -360,14 +380,7 @@ class _McapFile:
         f.flush()
         self._put(("stop", None, None))
         self._worker.join()
-
-    def abort(self) -> None:
-        """Stop the worker without finishing the file (what is on disk stays recoverable)."""
-        try:
-            self._jobs.put(("stop", None, None), timeout=5)
-        except queue.Full:
-            pass
-        self._worker.join(timeout=10)
+        self._file_worker.join()
 
 
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")

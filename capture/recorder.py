@@ -197,13 +197,14 @@ class Recorder:
         cls = self._classes.get(key, ...)
         if cls is ...:
             cls = self._classes[key] = message_class(key)
-        if cls is not None and self.config.check_payloads:
+        is_stats = key.startswith(self._stats_prefix)
+        if cls is not None and (self.config.check_payloads or is_stats):
             try:
                 cls().ParseFromString(sample.payload)
             except Exception:  # DecodeError and friends: a malformed payload is counted, never fatal
                 self._malformed[key] += 1
             else:
-                if key.startswith(self._stats_prefix):
+                if is_stats:
                     self._on_node_stats(sample.payload)
         self._writer.write(key, sample.payload, sequence=sample.sequence, publish_ns=sample.publish_ns,
                            log_ns=sample.receive_ns)

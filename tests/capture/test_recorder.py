@@ -19,7 +19,7 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 
 from capture.bus import free_port
-from capture.logfile import (COUNTS_METADATA, LOG_METADATA, LogAttachment, LogDamaged, LogReader, LogWriter,
+from capture.logfile import (LOG_METADATA, LogAttachment, LogDamaged, LogReader, LogWriter,
                              part_path, recover)
 from capture.messages import LOG_FORMAT_VERSION, NodeStats, RawImage, RobotState, TopicCount
 from capture.recorder import RecorderConfig
