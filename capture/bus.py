@@ -57,8 +57,9 @@ def free_port() -> int:
 
 @dataclass(frozen=True)
 class BusConfig:
-    """Where a node's Zenoh session listens and connects. ``mode``: peer (default) or client (through a
-    router at ``connect``)."""
+    """Where a node's Zenoh session listens and connects. ``mode``: peer (default), client (through a
+    router at ``connect``) or router (a session's hub: it forwards between peers that have not linked
+    up directly yet)."""
 
     cell: str = "cell0"
     mode: str = "peer"
@@ -69,8 +70,8 @@ class BusConfig:
     def __post_init__(self) -> None:
         if not _CELL_NAME.match(self.cell):
             raise ConfigError(f"cell name {self.cell!r} must be letters, digits, '_' or '-' (it is a key chunk)")
-        if self.mode not in ("peer", "client"):
-            raise ConfigError(f"bus mode must be 'peer' or 'client', got {self.mode!r}")
+        if self.mode not in ("peer", "client", "router"):
+            raise ConfigError(f"bus mode must be 'peer', 'client' or 'router', got {self.mode!r}")
         for endpoint in (*self.listen, *self.connect):
             if not _ENDPOINT.match(endpoint):
                 raise ConfigError(f"bad endpoint {endpoint!r}; endpoints look like tcp/127.0.0.1:7447")
@@ -90,7 +91,7 @@ class BusConfig:
     def zenoh_config(self) -> zenoh.Config:
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(self.mode))
-        if self.mode == "peer":
+        if self.mode != "client":
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
@@ -142,11 +143,11 @@ class Subscription:
     """Everything published on a key expression, in arrival order, in an unbounded queue (nothing is
     dropped on our side; Zenoh's reliable transport blocks the publisher instead)."""
 
-    def __init__(self, bus: "Bus", key_expr: str) -> None:
+    def __init__(self, bus: "Bus", key_exprs: list[str]) -> None:
         self._bus = bus
         self._queue: queue.SimpleQueue[Sample] = queue.SimpleQueue()
         self._last: dict[str, int] = {}
-        self._sub = bus.session.declare_subscriber(key_expr, self._on_sample)
+        self._subs = [bus.session.declare_subscriber(k, self._on_sample) for k in key_exprs]
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         now = time.time_ns()
@@ -178,7 +179,8 @@ class Subscription:
                 return out
 
     def close(self) -> None:
-        self._sub.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
 
 
 class Bus:
@@ -192,7 +194,13 @@ class Bus:
         except zenoh.ZError as exc:
             raise ConfigError(f"cannot open a Zenoh session with {config.to_dict()}: {exc}") from exc
         self.counts: dict[str, TopicCounts] = defaultdict(TopicCounts)
-        self._token = self.session.liveliness().declare_token(topic_key(config.cell, f"node/{node}"))
+        self._token = None
+
+    def announce(self) -> None:
+        """Declare this node alive (call it once its subscriptions are in place: a session starts the
+        plant only when every node it waits for is alive, so that nothing is published to nobody)."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(topic_key(self.config.cell, f"node/{self.node}"))
 
     def key(self, suffix: str) -> str:
         return topic_key(self.config.cell, suffix)
@@ -200,9 +208,12 @@ class Bus:
     def publisher(self, suffix: str) -> Publisher:
         return Publisher(self, suffix)
 
-    def subscribe(self, suffix_pattern: str) -> Subscription:
-        """Subscribe to ``twincell/<cell>/<suffix_pattern>`` (Zenoh wildcards allowed: ``**``)."""
-        return Subscription(self, self.key(suffix_pattern))
+    def subscribe(self, *suffix_patterns: str) -> Subscription:
+        """Subscribe to ``twincell/<cell>/<pattern>`` for each pattern (Zenoh wildcards allowed: ``**``),
+        all into one queue in arrival order."""
+        if not suffix_patterns:
+            raise ConfigError("subscribe needs at least one topic pattern")
+        return Subscription(self, [self.key(p) for p in suffix_patterns])
 
     def decode(self, sample: Sample, expected: type[Message] | None = None) -> Message | None:
         """The sample's message, or None (counted as malformed) when its bytes do not parse."""
@@ -239,7 +250,8 @@ class Bus:
 
     def close(self) -> None:
         try:
-            self._token.undeclare()
+            if self._token is not None:
+                self._token.undeclare()
         finally:
             self.session.close()
 

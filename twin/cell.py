@@ -32,6 +32,7 @@ CAMERA_EYE = (0.80, -0.50, 0.50)
 CAMERA_TARGET = (0.30, 0.02, 0.14)
 LAVAPIPE_ICD = "/usr/share/vulkan/icd.d/lvp_icd.json"
 ARRIVE_DISTANCE = 0.003  # P_Arrive: D_gt < 3 mm (paper §3.4.3)
+HOLD_MIN_WIDTH = 0.005  # a gripper closed wider than this holds something (closed on nothing it reaches 0)
 _DISTAL_LINKS = ("link_5", "link_6", "gripper_base", "finger_left", "finger_right")
 
 
@@ -295,6 +296,47 @@ class Cell:
         self._state = self._observe()
         return self._state
 
+    def sync(self, qpos: np.ndarray, gripper_width: float, gripper_open: bool, obstacle_pose: np.ndarray | None,
+             target_pose: np.ndarray | None) -> CellState:
+        """Make this cell a digital twin of another one for a moment: put the arm at the measured joints
+        and gripper width, and the obstacle and the target where they were seen (None: where they were
+        last), then observe D_ro, D_gt, D_gp and the stage as ``step`` does. One physics step with the
+        drives on their measured targets refreshes the contacts the touch check reads; nothing is
+        simulated forward, and collisions are the plant's to judge, not the twin's.
+
+        A grab is judged as a gripper reports it, not from contacts (a perceived pose a millimetre off
+        leaves one finger short of the part): closed on something (a width of more than
+        ``HOLD_MIN_WIDTH``) with the target between the fingers (D_gt < 2 cm)."""
+        if self.seed is None:
+            raise ConfigError("call reset(seed) before sync()")
+        q = np.asarray(qpos, dtype=float)
+        if q.shape != (6,) or not np.all(np.isfinite(q)) or not math.isfinite(gripper_width):
+            raise ConfigError(f"sync needs 6 finite joint angles and a finite gripper width, got {qpos!r}, {gripper_width!r}")
+        finger = float(np.clip(gripper_width / 2.0, 0.0, zu3.FINGER_TRAVEL))
+        full = np.concatenate([q, [finger, finger]])
+        self.robot.set_qpos(full)
+        self.robot.set_qvel(np.zeros_like(full))
+        self._set_targets(full)
+        self._q_target, self._v_target = q.copy(), np.zeros(6)
+        self._gripper_open = bool(gripper_open)
+        if obstacle_pose is not None and self.obstacle is not None:
+            self._obstacle_body.set_kinematic_target(matrix_pose(np.asarray(obstacle_pose, float)))
+            self.obstacle.set_pose(matrix_pose(np.asarray(obstacle_pose, float)))
+        if target_pose is not None:
+            self.task.set_target_pose(np.asarray(target_pose, float))
+        self.scene.step()
+        self.robot.set_qpos(full)  # undo the physics step's drift: the twin shows what was measured
+        if target_pose is not None:
+            self.task.set_target_pose(np.asarray(target_pose, float))
+        self._step += 1
+        grabbed = None
+        if self.task.grasp:
+            tcp = self.link_poses()["gripper_base"]
+            d_gt = float(np.linalg.norm(tcp[:3, 3] + tcp[:3, 2] * zu3.TCP_OFFSET - self.task.grasp_pose()[:3, 3]))
+            grabbed = not self._gripper_open and gripper_width > HOLD_MIN_WIDTH and d_gt < 0.02
+        self._state = self._observe(grabbed)
+        return self._state
+
     # -- contacts and distances ----------------------------------------------------------------
     def _robot_touches_obstacle(self) -> bool:
         oid = self.obstacle.per_scene_id
@@ -342,8 +384,9 @@ class Cell:
             raise ConfigError("call reset(seed) before state()")
         return self._state
 
-    def _observe(self) -> CellState:
-        """Read the simulator once per control step: D_ro with this step's noise draw, and the stage."""
+    def _observe(self, grabbed: bool | None = None) -> CellState:
+        """Read the simulator once per control step: D_ro with this step's noise draw, and the stage.
+        ``grabbed``: the grab as a gripper reports it (``sync``), instead of the contacts."""
         poses = self.link_poses()
         qpos = np.asarray(self.robot.qpos, dtype=float)
         tcp = poses["gripper_base"].copy()
@@ -362,7 +405,9 @@ class Cell:
         d_gt = float(np.linalg.norm(tcp[:3, 3] - grasp[:3, 3]))
         d_gp = float(np.linalg.norm(tcp[:3, 3] - goal))
         fingers = self._fingers_touching(self.task.target_entity)
-        if self.task.grasp:
+        if self.task.grasp and grabbed is not None:
+            manipulated = grabbed
+        elif self.task.grasp:
             manipulated = len(fingers) == 2 and not self._gripper_open
         else:
             manipulated = len(fingers) >= 1

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import sapien
 
-from twin.build import Materials, add_box, add_cylinder, pose_matrix
+from twin.build import Materials, add_box, add_cylinder, matrix_pose, pose_matrix
 from twincell.errors import UnknownNameError
 
 __all__ = ["TASKS", "TARGET_REGION", "TaskFixture", "make_task", "Stage", "down_pose", "next_stage"]
@@ -114,6 +114,12 @@ class TaskFixture(ABC):
 
     def pre_step(self) -> None:
         """Called before every physics step (e.g. the switch's detent)."""
+
+    def set_target_pose(self, pose: np.ndarray) -> None:
+        """Put the target where ``pose`` (this fixture's ``target_pose`` convention) says it is: how a
+        digital twin takes a perceived pose. Free parts are moved; jointed ones take the joint position
+        that puts their target there, within the joint's travel."""
+        self.target_entity.set_pose(matrix_pose(np.asarray(pose, float)))
 
     def _dynamic(self, name: str, build_shapes, mass: float | None = None, kinematic=False) -> sapien.Entity:
         b = self.scene.create_actor_builder()
@@ -294,6 +300,11 @@ class DrawerOpen(_JointFixture):
     def goal_position(self) -> np.ndarray:
         return self.start - np.array([self.OPEN_FOR_SUCCESS + 0.02, 0, 0])
 
+    def set_target_pose(self, pose: np.ndarray) -> None:
+        opening = float(np.clip(self.start[0] - pose[0, 3], 0.0, self.TRAVEL))
+        self.art.set_qpos(np.array([-opening]))
+        self.art.set_qvel(np.zeros(1))
+
     def progress(self) -> float:
         return float(-self.art.qpos[0])
 
@@ -360,6 +371,11 @@ class LightSwitch(_JointFixture):
     def progress(self) -> float:
         return self.tilt()
 
+    def set_target_pose(self, pose: np.ndarray) -> None:
+        d = np.asarray(pose, float)[:3, 3] - self.pivot
+        self.art.set_qpos(np.array([float(np.clip(math.atan2(d[0], d[2]), -0.7, 0.7))]))
+        self.art.set_qvel(np.zeros(1))
+
     def success(self) -> bool:
         return self.tilt() * -self.start_sign > math.radians(15)
 
@@ -411,6 +427,11 @@ class ButtonPress(_JointFixture):
 
     def progress(self) -> float:
         return self.depression()
+
+    def set_target_pose(self, pose: np.ndarray) -> None:
+        depression = float(np.clip(self.TOP_Z - pose[2, 3], 0.0, self.TRAVEL))
+        self.art.set_qpos(np.array([-depression]))
+        self.art.set_qvel(np.zeros(1))
 
     def success(self) -> bool:
         return self.depression() >= self.PRESS_FOR_SUCCESS

@@ -182,7 +182,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_perceive_parser(sub)
 
+    from capture.record_cli import add_record_parsers
+    from capture.session_cli import add_session_parsers
     from learn.tune_cli import add_tune_parser
+
+    add_session_parsers(sub)
+    add_record_parsers(sub)
 
     add_tune_parser(sub)
 

@@ -45,17 +45,21 @@ class UnknownObject(_message.Message):
     def __init__(self, centroid: _Optional[_Iterable[float]] = ..., extent: _Optional[_Iterable[float]] = ..., pixel_count: _Optional[int] = ..., best_label: _Optional[str] = ..., best_score: _Optional[float] = ...) -> None: ...
 
 class Detections(_message.Message):
-    __slots__ = ("header", "camera_sequence", "detections", "unknown", "reason", "ground_truth")
+    __slots__ = ("header", "camera_sequence", "detections", "unknown", "reason", "ground_truth", "halt", "halt_reason")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     CAMERA_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     DETECTIONS_FIELD_NUMBER: _ClassVar[int]
     UNKNOWN_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
     GROUND_TRUTH_FIELD_NUMBER: _ClassVar[int]
+    HALT_FIELD_NUMBER: _ClassVar[int]
+    HALT_REASON_FIELD_NUMBER: _ClassVar[int]
     header: _header_pb2.Header
     camera_sequence: int
     detections: _containers.RepeatedCompositeFieldContainer[Detection]
     unknown: _containers.RepeatedCompositeFieldContainer[UnknownObject]
     reason: str
     ground_truth: bool
-    def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., camera_sequence: _Optional[int] = ..., detections: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., unknown: _Optional[_Iterable[_Union[UnknownObject, _Mapping]]] = ..., reason: _Optional[str] = ..., ground_truth: _Optional[bool] = ...) -> None: ...
+    halt: bool
+    halt_reason: str
+    def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., camera_sequence: _Optional[int] = ..., detections: _Optional[_Iterable[_Union[Detection, _Mapping]]] = ..., unknown: _Optional[_Iterable[_Union[UnknownObject, _Mapping]]] = ..., reason: _Optional[str] = ..., ground_truth: _Optional[bool] = ..., halt: _Optional[bool] = ..., halt_reason: _Optional[str] = ...) -> None: ...

@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from capture.messages.v1 import header_pb2 as capture_dot_messages_dot_v1_dot_header__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1e\x63\x61pture/messages/v1/twin.proto\x12\x0btwincell.v1\x1a capture/messages/v1/header.proto\"\xa5\x03\n\tTwinState\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.twincell.v1.Header\x12\x0c\n\x04step\x18\x02 \x01(\x04\x12&\n\x08tcp_pose\x18\x03 \x01(\x0b\x32\x14.twincell.v1.Matrix4\x12)\n\x0btarget_pose\x18\x04 \x01(\x0b\x32\x14.twincell.v1.Matrix4\x12(\n\ngrasp_pose\x18\x05 \x01(\x0b\x32\x14.twincell.v1.Matrix4\x12\x15\n\rgoal_position\x18\x06 \x03(\x01\x12\x14\n\x0chas_obstacle\x18\x07 \x01(\x08\x12+\n\robstacle_pose\x18\x08 \x01(\x0b\x32\x14.twincell.v1.Matrix4\x12\x0c\n\x04\x64_ro\x18\t \x01(\x01\x12\x0c\n\x04\x64_gt\x18\n \x01(\x01\x12\x0c\n\x04\x64_gp\x18\x0b \x01(\x01\x12\r\n\x05stage\x18\x0c \x01(\r\x12\x13\n\x0btarget_seen\x18\r \x01(\x08\x12\x15\n\robstacle_seen\x18\x0e \x01(\x08\x12\x16\n\x0eperception_age\x18\x0f \x01(\x01\x12\x11\n\ttask_done\x18\x10 \x01(\x08\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1e\x63\x61pture/messages/v1/twin.proto\x12\x0btwincell.v1\x1a capture/messages/v1/header.proto\"\xc8\x03\n\tTwinState\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.twincell.v1.Header\x12\x0c\n\x04step\x18\x02 \x01(\x04\x12&\n\x08tcp_pose\x18\x03 \x01(\x0b\x32\x14.twincell.v1.Matrix4\x12)\n\x0btarget_pose\x18\x04 \x01(\x0b\x32\x14.twincell.v1.Matrix4\x12(\n\ngrasp_pose\x18\x05 \x01(\x0b\x32\x14.twincell.v1.Matrix4\x12\x15\n\rgoal_position\x18\x06 \x03(\x01\x12\x14\n\x0chas_obstacle\x18\x07 \x01(\x08\x12+\n\robstacle_pose\x18\x08 \x01(\x0b\x32\x14.twincell.v1.Matrix4\x12\x0c\n\x04\x64_ro\x18\t \x01(\x01\x12\x0c\n\x04\x64_gt\x18\n \x01(\x01\x12\x0c\n\x04\x64_gp\x18\x0b \x01(\x01\x12\r\n\x05stage\x18\x0c \x01(\r\x12\x13\n\x0btarget_seen\x18\r \x01(\x08\x12\x15\n\robstacle_seen\x18\x0e \x01(\x08\x12\x16\n\x0eperception_age\x18\x0f \x01(\x01\x12\x11\n\ttask_done\x18\x10 \x01(\x08\x12\x0c\n\x04halt\x18\x11 \x01(\x08\x12\x13\n\x0bhalt_reason\x18\x12 \x01(\tb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,5 +33,5 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'capture.messages.v1.twin_pb
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_TWINSTATE']._serialized_start=82
-  _globals['_TWINSTATE']._serialized_end=503
+  _globals['_TWINSTATE']._serialized_end=538
 # @@protoc_insertion_point(module_scope)

@@ -8,7 +8,7 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class TwinState(_message.Message):
-    __slots__ = ("header", "step", "tcp_pose", "target_pose", "grasp_pose", "goal_position", "has_obstacle", "obstacle_pose", "d_ro", "d_gt", "d_gp", "stage", "target_seen", "obstacle_seen", "perception_age", "task_done")
+    __slots__ = ("header", "step", "tcp_pose", "target_pose", "grasp_pose", "goal_position", "has_obstacle", "obstacle_pose", "d_ro", "d_gt", "d_gp", "stage", "target_seen", "obstacle_seen", "perception_age", "task_done", "halt", "halt_reason")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     STEP_FIELD_NUMBER: _ClassVar[int]
     TCP_POSE_FIELD_NUMBER: _ClassVar[int]
@@ -25,6 +25,8 @@ class TwinState(_message.Message):
     OBSTACLE_SEEN_FIELD_NUMBER: _ClassVar[int]
     PERCEPTION_AGE_FIELD_NUMBER: _ClassVar[int]
     TASK_DONE_FIELD_NUMBER: _ClassVar[int]
+    HALT_FIELD_NUMBER: _ClassVar[int]
+    HALT_REASON_FIELD_NUMBER: _ClassVar[int]
     header: _header_pb2.Header
     step: int
     tcp_pose: _header_pb2.Matrix4
@@ -41,4 +43,6 @@ class TwinState(_message.Message):
     obstacle_seen: bool
     perception_age: float
     task_done: bool
-    def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., step: _Optional[int] = ..., tcp_pose: _Optional[_Union[_header_pb2.Matrix4, _Mapping]] = ..., target_pose: _Optional[_Union[_header_pb2.Matrix4, _Mapping]] = ..., grasp_pose: _Optional[_Union[_header_pb2.Matrix4, _Mapping]] = ..., goal_position: _Optional[_Iterable[float]] = ..., has_obstacle: _Optional[bool] = ..., obstacle_pose: _Optional[_Union[_header_pb2.Matrix4, _Mapping]] = ..., d_ro: _Optional[float] = ..., d_gt: _Optional[float] = ..., d_gp: _Optional[float] = ..., stage: _Optional[int] = ..., target_seen: _Optional[bool] = ..., obstacle_seen: _Optional[bool] = ..., perception_age: _Optional[float] = ..., task_done: _Optional[bool] = ...) -> None: ...
+    halt: bool
+    halt_reason: str
+    def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., step: _Optional[int] = ..., tcp_pose: _Optional[_Union[_header_pb2.Matrix4, _Mapping]] = ..., target_pose: _Optional[_Union[_header_pb2.Matrix4, _Mapping]] = ..., grasp_pose: _Optional[_Union[_header_pb2.Matrix4, _Mapping]] = ..., goal_position: _Optional[_Iterable[float]] = ..., has_obstacle: _Optional[bool] = ..., obstacle_pose: _Optional[_Union[_header_pb2.Matrix4, _Mapping]] = ..., d_ro: _Optional[float] = ..., d_gt: _Optional[float] = ..., d_gp: _Optional[float] = ..., stage: _Optional[int] = ..., target_seen: _Optional[bool] = ..., obstacle_seen: _Optional[bool] = ..., perception_age: _Optional[float] = ..., task_done: _Optional[bool] = ..., halt: _Optional[bool] = ..., halt_reason: _Optional[str] = ...) -> None: ...

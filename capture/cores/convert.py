@@ -1,0 +1,131 @@
+"""Between the cores' domain values (numpy poses, frames, perception results) and the messages."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+from google.protobuf.timestamp_pb2 import Timestamp
+
+from capture.messages import (CameraCalibration, Detection, Detections, FrameTransforms, Header, Matrix4, Message,
+                              RawImage, UnknownObject)
+from twincell.errors import ConfigError
+
+__all__ = ["Output", "Sequencer", "matrix", "from_matrix", "stamp", "header", "color_image", "depth_image",
+           "calibration", "transforms", "detections_message", "image_array", "ref"]
+
+
+class Output(NamedTuple):
+    """A message a core wants published: topic suffix, message, and its sequence number on that topic."""
+
+    suffix: str
+    message: Message
+    sequence: int
+
+
+@dataclass
+class Sequencer:
+    """Per-topic sequence numbers from 1, owned by the core so that replay numbers outputs as live did."""
+
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def next(self, suffix: str) -> int:
+        self.counts[suffix] = self.counts.get(suffix, 0) + 1
+        return self.counts[suffix]
+
+
+def matrix(m: np.ndarray) -> Matrix4:
+    return Matrix4(m=np.asarray(m, dtype=float).reshape(16).tolist())
+
+
+def from_matrix(msg: Matrix4) -> np.ndarray:
+    if len(msg.m) != 16:
+        raise ConfigError(f"a Matrix4 needs 16 values, got {len(msg.m)}")
+    return np.asarray(msg.m, dtype=float).reshape(4, 4)
+
+
+def stamp(t: float) -> Timestamp:
+    ns = int(round(t * 1e9))
+    return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
+
+
+def ref(topic: str, sequence: int):
+    from capture.messages import InputRef
+
+    return InputRef(topic=topic, sequence=int(sequence))
+
+
+def header(sequence: int, t: float, episode: int, inputs: list[tuple[str, int]] = ()) -> Header:
+    return Header(sequence=sequence, stamp=t, episode=episode, inputs=[ref(k, s) for k, s in inputs])
+
+
+def color_image(color: np.ndarray, t: float) -> RawImage:
+    h, w = color.shape[:2]
+    return RawImage(timestamp=stamp(t), frame_id="camera", width=w, height=h, encoding="rgb8", step=3 * w,
+                    data=np.ascontiguousarray(color, dtype=np.uint8).tobytes())
+
+
+def depth_image(depth: np.ndarray, t: float) -> RawImage:
+    h, w = depth.shape[:2]
+    return RawImage(timestamp=stamp(t), frame_id="camera", width=w, height=h, encoding="32FC1", step=4 * w,
+                    data=np.ascontiguousarray(depth, dtype="<f4").tobytes())
+
+
+def image_array(msg: RawImage) -> np.ndarray:
+    """A RawImage's pixels as an array (rgb8 → (H,W,3) uint8, 32FC1 → (H,W) float32); a size or encoding
+    that does not match its data is an error naming both."""
+    dtypes = {"rgb8": (np.uint8, 3), "32FC1": (np.dtype("<f4"), 1), "mono8": (np.uint8, 1)}
+    if msg.encoding not in dtypes:
+        raise ConfigError(f"image encoding {msg.encoding!r} is not one of {sorted(dtypes)}")
+    dtype, channels = dtypes[msg.encoding]
+    expected = msg.width * msg.height * channels * np.dtype(dtype).itemsize
+    if len(msg.data) != expected:
+        raise ConfigError(f"a {msg.width}x{msg.height} {msg.encoding} image needs {expected} bytes, got {len(msg.data)}")
+    a = np.frombuffer(msg.data, dtype=dtype)
+    return a.reshape(msg.height, msg.width, channels) if channels > 1 else a.reshape(msg.height, msg.width)
+
+
+def calibration(k: np.ndarray, width: int, height: int, t: float) -> CameraCalibration:
+    k = np.asarray(k, dtype=float)
+    p = np.zeros((3, 4))
+    p[:, :3] = k
+    return CameraCalibration(timestamp=stamp(t), frame_id="camera", width=width, height=height,
+                             distortion_model="plumb_bob", D=[0.0] * 5, K=k.reshape(9).tolist(),
+                             R=np.eye(3).reshape(9).tolist(), P=p.reshape(12).tolist())
+
+
+def _quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation matrix."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(r).as_quat()
+    return float(x), float(y), float(z), float(w)
+
+
+def transforms(poses: dict[str, np.ndarray], t: float, parent: str = "world") -> FrameTransforms:
+    """One FrameTransform per named frame, from ``parent`` (the world)."""
+    msg = FrameTransforms()
+    ts = stamp(t)
+    for name, m in poses.items():
+        tf = msg.transforms.add()
+        tf.timestamp.CopyFrom(ts)
+        tf.parent_frame_id, tf.child_frame_id = parent, name
+        tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in m[:3, 3])
+        q = _quaternion(m[:3, :3])
+        tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = q
+    return msg
+
+
+def detections_message(result, hdr: Header, camera_sequence: int, ground_truth: bool = False) -> Detections:
+    """A ``capture.perception.PerceptionResult`` as a Detections message."""
+    msg = Detections(header=hdr, camera_sequence=camera_sequence, reason=result.reason or "", ground_truth=ground_truth)
+    for d in result.detections:
+        msg.detections.append(Detection(label=d.label, kind=d.kind, pose=matrix(d.pose), score=float(d.score),
+                                        pixel_count=int(d.pixel_count),
+                                        scores={k: float(v) for k, v in sorted(d.scores.items())}))
+    for u in result.unknown:
+        msg.unknown.append(UnknownObject(centroid=np.asarray(u.centroid, float).tolist(),
+                                         extent=np.asarray(u.extent, float).tolist(), pixel_count=int(u.pixel_count),
+                                         best_label=u.best_label or "", best_score=float(u.best_score)))
+    return msg

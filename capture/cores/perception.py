@@ -1,0 +1,158 @@
+"""The perception core on messages: one camera frame (colour, depth, calibration) and the robot's tf at
+the same instant in; detections, the perceived poses for viewers and, on a change, a safety event out.
+
+The robot's links (from the tf, as a driver computes them from its encoders) are cut out of the depth
+so that the arm is not taken for an unknown object. An unknown object in the workspace raises a halt;
+the halt clears after ``clear_frames`` frames in a row without one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from capture.cores.convert import Output, Sequencer, detections_message, header, image_array, stamp
+from capture.messages import (CameraCalibration, Detections, FrameTransforms, PosesInFrame, RawImage, SafetyEvent,
+                              topic_key)
+from capture.perception.camera import CameraFrame
+from capture.perception.core import PerceptionConfig, PerceptionResult, perceive
+from twincell.errors import ConfigError
+
+__all__ = ["PerceptionNodeConfig", "PerceptionCore", "tf_poses", "link_boxes"]
+
+
+@dataclass(frozen=True)
+class PerceptionNodeConfig:
+    cell: str = "cell0"
+    clear_frames: int = 3
+    link_margin: float = 0.01  # m the robot's link boxes grow by before they are cut out
+
+    def perception_config(self, width: int, height: int) -> PerceptionConfig:
+        return PerceptionConfig(width=width, height=height)
+
+
+def tf_poses(msg: FrameTransforms) -> dict[str, np.ndarray]:
+    """child frame → 4x4 world pose of a FrameTransforms message (all from the world)."""
+    from scipy.spatial.transform import Rotation
+
+    out = {}
+    for tf in msg.transforms:
+        m = np.eye(4)
+        r = tf.rotation
+        m[:3, :3] = Rotation.from_quat([r.x, r.y, r.z, r.w]).as_matrix()
+        m[:3, 3] = (tf.translation.x, tf.translation.y, tf.translation.z)
+        out[tf.child_frame_id] = m
+    return out
+
+
+def link_boxes(poses: dict[str, np.ndarray], margin: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The robot's collision boxes in the world from its link poses, each grown by ``margin``."""
+    from twin.robot import LINK_PARTS, part_boxes
+
+    out = []
+    for link in LINK_PARTS:
+        if link in poses:
+            local, half = part_boxes(link)
+            out.extend((poses[link] @ m, h + margin) for m, h in zip(local, half))
+    return out
+
+
+class PerceptionCore:
+    def __init__(self, config: PerceptionNodeConfig = PerceptionNodeConfig()) -> None:
+        self.config = config
+        self.seq = Sequencer()
+        self.halted, self.reason = False, ""
+        self.episode: int | None = None
+        self._clean_frames = 0
+        self._configs: dict[tuple[int, int], PerceptionConfig] = {}
+
+    def key(self, suffix: str) -> str:
+        return topic_key(self.config.cell, suffix)
+
+    def start_episode(self, episode: int) -> None:
+        """A new episode starts with a clear workspace state."""
+        self.episode, self.halted, self.reason, self._clean_frames = episode, False, "", 0
+
+    def process(self, episode: int, color: tuple[RawImage, int], depth: tuple[RawImage, int],
+                calib: tuple[CameraCalibration, int], tf: tuple[FrameTransforms, int]) -> list[Output]:
+        """Perceive one frame; each argument is (message, its sequence). Never raises on bad input: a
+        frame that cannot be used gives detections with a reason and no pose."""
+        (c, c_seq), (d, d_seq), (k, k_seq), (f, f_seq) = color, depth, calib, tf
+        t = c.timestamp.seconds + c.timestamp.nanos * 1e-9
+        inputs = [(self.key("camera/color"), c_seq), (self.key("camera/depth"), d_seq),
+                  (self.key("camera/calibration"), k_seq), (self.key("tf"), f_seq)]
+        result, poses = self._perceive(c, d, k, f)
+        n = self.seq.next("perception/detections")
+        events = self._safety_events(result, t, episode, [(self.key("perception/detections"), n)])
+        detections = detections_message(result, header(n, t, episode, inputs), c_seq)
+        detections.halt, detections.halt_reason = self.halted, self.reason
+        out = [Output("perception/detections", detections, n),
+               Output("perception/poses", self._poses(result, t), self.seq.next("perception/poses")), *events]
+        return out
+
+    def _safety_events(self, result: PerceptionResult, t: float, episode: int, detection_ref) -> list[Output]:
+        """Advance the halt state on this frame's result; the events of its changes."""
+        out = []
+        if result.reason is None:
+            if result.unknown and not self.halted:
+                self.halted, self._clean_frames = True, 0
+                self.reason = f"{len(result.unknown)} unknown object(s) in the workspace"
+                out.append(self._safety(True, self.reason, result, t, episode, detection_ref))
+            elif not result.unknown and self.halted:
+                self._clean_frames += 1
+                if self._clean_frames >= self.config.clear_frames:
+                    self.halted, self.reason = False, ""
+                    out.append(self._safety(False, f"workspace clear for {self._clean_frames} frames", result, t,
+                                            episode, detection_ref))
+            elif result.unknown:
+                self._clean_frames = 0
+        return out
+
+    def _perceive(self, c: RawImage, d: RawImage, k: CameraCalibration, f: FrameTransforms):
+        try:
+            color, depth = image_array(c), image_array(d)
+            if len(k.K) != 9:
+                raise ConfigError(f"calibration needs 9 values in K, got {len(k.K)}")
+            poses = tf_poses(f)
+            if "camera" not in poses:
+                raise ConfigError("the tf has no 'camera' frame: the camera's pose is unknown")
+        except ConfigError as exc:
+            return PerceptionResult([], [], f"bad frame: {exc}"), {}
+        key = (int(c.width), int(c.height))
+        if key not in self._configs:
+            try:
+                self._configs[key] = self.config.perception_config(*key)
+            except ConfigError as exc:
+                return PerceptionResult([], [], f"bad frame: {exc}"), {}
+        frame = CameraFrame(color=color, depth=depth, intrinsics=np.asarray(k.K, float).reshape(3, 3),
+                            camera_pose=poses["camera"])
+        return perceive(frame, self._configs[key], exclude_boxes=link_boxes(poses, self.config.link_margin)), poses
+
+    def _poses(self, result: PerceptionResult, t: float) -> PosesInFrame:
+        from scipy.spatial.transform import Rotation
+
+        msg = PosesInFrame(timestamp=stamp(t), frame_id="world")
+        for det in result.detections:
+            p = msg.poses.add()
+            p.position.x, p.position.y, p.position.z = (float(v) for v in det.pose[:3, 3])
+            x, y, z, w = Rotation.from_matrix(det.pose[:3, :3]).as_quat()
+            p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = float(x), float(y), float(z), float(w)
+        return msg
+
+    def _safety(self, halt: bool, reason: str, result: PerceptionResult, t: float, episode: int, inputs) -> Output:
+        n = self.seq.next("safety")
+        unknown = detections_message(PerceptionResult([], result.unknown), header(0, t, episode), 0).unknown
+        return Output("safety", SafetyEvent(header=header(n, t, episode, inputs), halt=halt, reason=reason,
+                                            unknown=unknown), n)
+
+
+def detections_result(msg: Detections) -> dict[str, np.ndarray]:
+    """label → pose of a Detections message (the best-scored per label)."""
+    from capture.cores.convert import from_matrix
+
+    best: dict[str, tuple[float, np.ndarray]] = {}
+    for d in msg.detections:
+        if d.label not in best or d.score > best[d.label][0]:
+            best[d.label] = (d.score, from_matrix(d.pose))
+    return {k: v[1] for k, v in best.items()}

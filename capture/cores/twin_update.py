@@ -1,0 +1,120 @@
+"""The twin core: a second SAPIEN cell that knows the cell's layout (the job: fixture bases, the place
+area, as a real twin knows them from CAD) and takes everything that moves from its inputs: the arm
+from the robot state, the target and the obstacle from the detections (perception's, or the plant's
+true poses with ``--ground-truth``). Never from the plant's own state. It computes D_ro, D_gt, D_gp and
+the stage, and says how old its view is.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from capture.cores.convert import Output, Sequencer, from_matrix, header, matrix
+from capture.messages import Detections, EpisodeEvent, RobotState, SceneUpdate, TwinState, topic_key
+from twin.cell import Cell, CellConfig
+from twincell.errors import ConfigError
+
+__all__ = ["TwinConfig", "TwinCore", "DETECTION_SOURCES"]
+
+DETECTION_SOURCES = {"perception": "perception/detections", "truth": "plant/truth"}
+
+
+@dataclass(frozen=True)
+class TwinConfig:
+    cell: str = "cell0"
+    task: str = "pick_place"
+    obstacle: str | None = "plate"
+    motion: str = "1d"
+    distance_noise: float = 0.005  # D_n, m
+    source: str = "perception"     # or "truth" (--ground-truth)
+
+    def __post_init__(self) -> None:
+        if self.source not in DETECTION_SOURCES:
+            raise ConfigError(f"twin source must be one of {sorted(DETECTION_SOURCES)}, got {self.source!r}")
+
+    @property
+    def detections_topic(self) -> str:
+        return DETECTION_SOURCES[self.source]
+
+
+class TwinCore:
+    def __init__(self, config: TwinConfig = TwinConfig()) -> None:
+        self.config = config
+        self.cell = Cell(CellConfig(task=config.task, obstacle=config.obstacle, motion=config.motion,
+                                    distance_noise=config.distance_noise, exact_distance=False))
+        self.seq = Sequencer()
+        self.episode = -1
+        self._target: np.ndarray | None = None
+        self._obstacle: np.ndarray | None = None
+        self._target_label = ""
+
+    def key(self, suffix: str) -> str:
+        return topic_key(self.config.cell, suffix)
+
+    def start_episode(self, event: EpisodeEvent, episode: int) -> None:
+        """Lay the cell out for the episode's job; nothing that moves is known until it is seen."""
+        world = json.loads(event.world_json or "{}")
+        if world.get("task", self.config.task) != self.config.task:
+            raise ConfigError(f"episode is for task {world.get('task')!r}, this twin models {self.config.task!r}")
+        self.episode = episode
+        self.cell.reset(int(event.seed))
+        self._target_label = world.get("target_label") or self.cell.task.target_label
+        self._target = self._obstacle = None
+        self._seen_at: float | None = None
+
+    def update(self, robot: tuple[RobotState, int], detections: tuple[Detections, int] | None) -> list[Output]:
+        """The twin state for one robot state, with the newest detections (or none yet)."""
+        (r, r_seq) = robot
+        t = r.header.stamp
+        inputs = [(self.key("robot/state"), r_seq)]
+        target_seen = obstacle_seen = halt = False
+        halt_reason = ""
+        if detections is not None:
+            d, d_seq = detections
+            inputs.append((self.key(self.config.detections_topic), d_seq))
+            for det in sorted(d.detections, key=lambda x: -x.score):
+                if det.label == self._target_label and not target_seen:
+                    self._target, target_seen = from_matrix(det.pose), True
+                elif det.kind == "obstacle" and det.label == self.config.obstacle and not obstacle_seen:
+                    self._obstacle, obstacle_seen = from_matrix(det.pose), True
+            self._seen_at = d.header.stamp
+            halt, halt_reason = d.halt, d.halt_reason
+        s = self.cell.sync(np.asarray(r.joint_positions, float), r.gripper_width, r.gripper_open, self._obstacle,
+                           self._target)
+        n = self.seq.next("twin/state")
+        msg = TwinState(
+            header=header(n, t, self.episode, inputs), step=r.step, tcp_pose=matrix(s.tcp_pose),
+            target_pose=matrix(s.target_pose), grasp_pose=matrix(s.grasp_pose), goal_position=s.goal_position.tolist(),
+            has_obstacle=s.obstacle_pose is not None and self._obstacle is not None,
+            obstacle_pose=matrix(s.obstacle_pose if s.obstacle_pose is not None else np.eye(4)),
+            d_ro=s.d_ro if self._obstacle is not None else float("inf"), d_gt=s.d_gt, d_gp=s.d_gp, stage=s.stage,
+            target_seen=self._target is not None, obstacle_seen=obstacle_seen,
+            perception_age=t - self._seen_at if self._seen_at is not None else float("inf"), task_done=s.success,
+            halt=halt, halt_reason=halt_reason)
+        return [Output("twin/state", msg, n), Output("twin/scene", self._scene(s, t), self.seq.next("twin/scene"))]
+
+    def _scene(self, s, t: float) -> SceneUpdate:
+        """The twin's target and obstacle as boxes, for viewers."""
+        from capture.cores.convert import stamp
+        from twin.obstacle import obstacle_half_extents
+
+        scene = SceneUpdate()
+        items = [("target", s.target_pose, np.array([0.015, 0.015, 0.015]), (0.9, 0.3, 0.2))]
+        if self._obstacle is not None:
+            items.append(("obstacle", s.obstacle_pose, obstacle_half_extents(self.config.obstacle), (0.2, 0.5, 0.9)))
+        for name, pose, half, rgb in items:
+            from scipy.spatial.transform import Rotation
+
+            e = scene.entities.add()
+            e.timestamp.CopyFrom(stamp(t))
+            e.frame_id, e.id = "world", f"twin/{name}"
+            cube = e.cubes.add()
+            cube.pose.position.x, cube.pose.position.y, cube.pose.position.z = (float(v) for v in pose[:3, 3])
+            x, y, z, w = Rotation.from_matrix(pose[:3, :3]).as_quat()
+            cube.pose.orientation.x, cube.pose.orientation.y, cube.pose.orientation.z, cube.pose.orientation.w = x, y, z, w
+            cube.size.x, cube.size.y, cube.size.z = (float(2 * h) for h in half)
+            cube.color.r, cube.color.g, cube.color.b, cube.color.a = (*rgb, 0.6)
+        return scene

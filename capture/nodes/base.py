@@ -1,0 +1,133 @@
+"""What every node shares: the session config, the bus, publishing a core's outputs, stopping."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+from capture.bus import Bus, BusConfig, Sample
+from capture.cores.convert import Output, header
+from capture.messages import EpisodeEvent, Message, NodeStats, TopicCount
+from twincell.errors import ConfigError
+
+__all__ = ["NodeContext", "SessionSettings", "run_node", "log"]
+
+CLOCKS = ("lockstep", "realtime")
+
+
+@dataclass(frozen=True)
+class SessionSettings:
+    """One session's configuration, the same file for every node (and a metadata record of the log).
+    ``clock``: lockstep, where the plant waits for each command (deterministic whatever the machine's
+    load), or realtime, where it runs at 20 Hz of wall clock and holds when a command is late."""
+
+    bus: dict = field(default_factory=dict)
+    task: str = "pick_place"
+    obstacle: str | None = "plate"
+    motion: str = "1d"
+    episodes: int = 1
+    seeds: tuple[int, ...] = ()
+    source: str = "perception"  # or "truth" (--ground-truth)
+    planner: dict = field(default_factory=dict)
+    clock: str = "lockstep"
+    camera_hz: float = 12.0
+    width: int = 640
+    height: int = 480
+    max_steps: int = 1500
+    command_timeout: float = 30.0      # s the plant waits for a command in lockstep before it gives up
+    perception_timeout: float = 30.0   # s the twin waits for a frame's detections in lockstep
+
+    def __post_init__(self) -> None:
+        if self.clock not in CLOCKS:
+            raise ConfigError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
+        if len(self.seeds) != self.episodes:
+            raise ConfigError(f"{self.episodes} episodes need {self.episodes} seeds, got {len(self.seeds)}")
+
+    @classmethod
+    def load(cls, path: str) -> "SessionSettings":
+        with open(path) as f:
+            data = json.load(f)
+        data["seeds"] = tuple(data.get("seeds", ()))
+        return cls(**data)
+
+    def to_dict(self) -> dict:
+        from dataclasses import asdict
+
+        out = asdict(self)
+        out["seeds"] = list(self.seeds)
+        return out
+
+
+def log(node: str, message: str) -> None:
+    print(f"[{node}] {message}", file=sys.stderr, flush=True)
+
+
+class NodeContext:
+    """A node's bus, its publishers by topic, and the stop flag signals set."""
+
+    def __init__(self, name: str, settings: SessionSettings) -> None:
+        self.name, self.settings = name, settings
+        self.bus = Bus(BusConfig.from_dict(settings.bus), name)
+        self._publishers = {}
+        self.stop = threading.Event()
+        self._malformed_reported: set[str] = set()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.stop.set())
+
+    def key(self, suffix: str) -> str:
+        return self.bus.key(suffix)
+
+    def publish(self, outputs: list[Output]) -> None:
+        for out in outputs:
+            if out.suffix not in self._publishers:
+                self._publishers[out.suffix] = self.bus.publisher(out.suffix)
+            self._publishers[out.suffix].put(out.message, sequence=out.sequence)
+
+    def decode(self, sample: Sample, expected: type[Message] | None = None) -> Message | None:
+        message = self.bus.decode(sample, expected)
+        if message is None and sample.key not in self._malformed_reported:
+            self._malformed_reported.add(sample.key)
+            log(self.name, f"malformed payload on {sample.key} (sequence {sample.sequence}, {len(sample.payload)} "
+                           f"bytes) counted and skipped; further ones on this topic are only counted")
+        return message
+
+    def suffix(self, sample: Sample) -> str:
+        return sample.key.split("/", 2)[2]
+
+    def publish_stats(self, error: str = "") -> None:
+        topics = [TopicCount(topic=k, published=c.published, received=c.received, malformed=c.malformed, lost=c.lost)
+                  for k, c in sorted(self.bus.counts.items())]
+        stats = NodeStats(header=header(1, 0.0, 0), node=self.name, topics=topics, error=error)
+        self.bus.publisher(f"stats/{self.name}").put(stats, sequence=1)
+
+    def close(self) -> None:
+        time.sleep(0.2)  # let the last messages leave before the session closes
+        self.bus.close()
+
+
+def is_last_end(event: EpisodeEvent) -> bool:
+    return not event.start and event.last
+
+
+def run_node(name: str, settings: SessionSettings, body) -> int:
+    """Run ``body(ctx)`` with the stats and clean-up every node needs; returns the exit code."""
+    ctx = NodeContext(name, settings)
+    error, code = "", 0
+    try:
+        body(ctx)
+    except Exception as exc:  # the node dies, but says why first, and the others go on
+        import traceback
+
+        error, code = f"{type(exc).__name__}: {exc}", 1
+        log(name, f"stopped by an error: {error}")
+        traceback.print_exc()
+    finally:
+        try:
+            ctx.publish_stats(error)
+        finally:
+            ctx.close()
+    return code

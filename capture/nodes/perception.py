@@ -1,0 +1,64 @@
+"""The perception node: each camera frame (colour, depth, calibration) with the tf of the same control
+period through ``capture.perception``; publishes detections, perceived poses and safety events.
+
+Frames are put together by sequence numbers, never by arrival order (topics may overtake each other on
+the bus): the robot state names its camera frame, and the plant publishes one tf per robot state.
+"""
+
+from __future__ import annotations
+
+from capture.cores.perception import PerceptionCore, PerceptionNodeConfig
+from capture.messages import CameraCalibration, EpisodeEvent, FrameTransforms, RawImage, RobotState
+from capture.nodes.base import NodeContext, is_last_end
+
+_TYPES = {"camera/color": RawImage, "camera/depth": RawImage, "camera/calibration": CameraCalibration,
+          "tf": FrameTransforms, "robot/state": RobotState, "episode": EpisodeEvent}
+_KEEP = 256  # how many unmatched parts of each kind are kept
+
+
+def main(ctx: NodeContext) -> None:
+    core = PerceptionCore(PerceptionNodeConfig(cell=ctx.bus.config.cell))
+    sub = ctx.bus.subscribe(*_TYPES)
+    ctx.bus.announce()
+    parts: dict[str, dict[int, tuple]] = {k: {} for k in _TYPES if k != "episode"}
+    robots: list[tuple] = []   # robot states that name a frame, in order
+    started: set[int] = set()
+    last_episode = None
+    while not ctx.stop.is_set():
+        sample = sub.get(timeout=0.2)
+        if sample is None:
+            continue
+        suffix = ctx.suffix(sample)
+        msg = ctx.decode(sample, _TYPES.get(suffix))
+        if msg is None:
+            continue
+        if suffix == "episode":
+            if msg.start:
+                started.add(msg.header.episode)
+            elif is_last_end(msg):
+                last_episode = msg.header.episode
+        elif suffix == "robot/state":
+            if msg.camera_sequence:
+                robots.append((msg, sample.sequence))
+        else:
+            store = parts[suffix]
+            store[sample.sequence] = (msg, sample.sequence)
+            if len(store) > _KEEP:
+                store.pop(min(store))
+        while robots and robots[0][0].header.episode in started:
+            robot, r_seq = robots[0]
+            c = robot.camera_sequence
+            have = [parts[k].get(c) for k in ("camera/color", "camera/depth", "camera/calibration")]
+            tf = parts["tf"].get(r_seq)
+            if None in have or tf is None:
+                break
+            robots.pop(0)
+            for k in ("camera/color", "camera/depth", "camera/calibration"):
+                del parts[k][c]
+            del parts["tf"][r_seq]
+            if robot.header.episode != core.episode:
+                core.start_episode(robot.header.episode)
+            ctx.publish(core.process(robot.header.episode, *have, tf))
+        if last_episode is not None and not robots:
+            return
+

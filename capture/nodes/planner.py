@@ -1,0 +1,68 @@
+"""The planner node: one command per robot state, computed from the twin state of that step. It halts
+on perception's safety events: their state travels with the detections into the twin state.
+
+Inputs are matched by (episode, step), not by arrival order; a state of an episode whose start event
+has not arrived yet waits for it.
+"""
+
+from __future__ import annotations
+
+from capture.cores.planner import PlannerConfig, PlannerCore
+from capture.messages import EpisodeEvent, RobotState, TwinState
+from capture.nodes.base import NodeContext, is_last_end, log
+from learn.reward import RewardConfig
+
+
+def planner_config(ctx: NodeContext) -> PlannerConfig:
+    p = dict(ctx.settings.planner)
+    reward = RewardConfig(**p.pop("reward", {}))
+    return PlannerConfig(cell=ctx.bus.config.cell, task=ctx.settings.task, reward=reward, **p)
+
+
+def main(ctx: NodeContext) -> None:
+    core = PlannerCore(planner_config(ctx))
+    types = {"twin/state": TwinState, "robot/state": RobotState, "episode": EpisodeEvent}
+    sub = ctx.bus.subscribe(*types)
+    ctx.bus.announce()
+    starts: dict[int, EpisodeEvent] = {}
+    robots: dict[tuple[int, int], tuple] = {}  # (episode, step) -> (robot state, sequence)
+    twins: list[tuple] = []
+    last_episode, halted = None, False
+    while not ctx.stop.is_set():
+        sample = sub.get(timeout=0.2)
+        if sample is None:
+            continue
+        suffix = ctx.suffix(sample)
+        msg = ctx.decode(sample, types.get(suffix))
+        if msg is None:
+            continue
+        if suffix == "episode":
+            if msg.start:
+                starts[msg.header.episode] = msg
+            elif is_last_end(msg):
+                last_episode = msg.header.episode
+        elif suffix == "robot/state":
+            robots[(msg.header.episode, msg.step)] = (msg, sample.sequence)
+        else:
+            twins.append((msg, sample.sequence))
+        while twins:
+            twin = twins[0]
+            episode = twin[0].header.episode
+            if episode != core.episode:
+                if episode not in starts:
+                    break
+                core.start_episode(starts.pop(episode), episode)
+                halted = False
+            robot = robots.pop((episode, twin[0].step), None)
+            if robot is None:
+                break
+            twins.pop(0)
+            if twin[0].halt != halted:
+                halted = twin[0].halt
+                log(ctx.name, f"episode {episode} step {twin[0].step}: " +
+                    (f"halt: {twin[0].halt_reason}" if halted else "resume"))
+            ctx.publish(core.decide(twin, robot))
+            for key in [k for k in robots if k[0] < episode or (k[0] == episode and k[1] < twin[0].step)]:
+                del robots[key]
+        if last_episode is not None and core.episode == last_episode and not twins:
+            return

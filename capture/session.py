@@ -1,0 +1,264 @@
+"""A live cell session: the recorder, perception, twin, planner and plant, each its own process, on one
+Zenoh bus, for N episodes, recorded to MCAP.
+
+The session's own Zenoh router listens on a loopback port and every node, a peer, connects to it; the
+router forwards between peers until gossip has linked them directly. Nodes come up in order (recorder, then the others, the plant last, once all
+are alive), so nothing is published before it is recorded. Each episode's outcome is printed as the
+plant reports it. Ctrl-C aborts the running episode, lets every node publish its counts, and closes the
+log; a node that dies is reported with its last words, the rest are stopped, and the recorder keeps
+what it has.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+
+from capture.bus import Bus, BusConfig, free_port
+from capture.messages import EpisodeEvent, EpisodeOutcome, LOG_FORMAT_VERSION
+from capture.nodes.base import SessionSettings
+from twincell.errors import ConfigError, TwincellError
+
+__all__ = ["SessionConfig", "run_session", "OUTCOME_NAMES", "session_metadata"]
+
+OUTCOME_NAMES = {EpisodeOutcome.EPISODE_OUTCOME_SUCCESS: "success", EpisodeOutcome.EPISODE_OUTCOME_COLLISION: "collision",
+                 EpisodeOutcome.EPISODE_OUTCOME_OVERTIME: "overtime", EpisodeOutcome.EPISODE_OUTCOME_ABORTED: "aborted"}
+_PACKAGES = ("twincell", "numpy", "sapien", "torch", "stable-baselines3", "gymnasium", "eclipse-zenoh", "mcap",
+             "protobuf", "foxglove-schemas-protobuf", "opencv-python", "open3d")
+
+
+class SessionError(TwincellError):
+    """A session could not run or lost a node."""
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    task: str = "pick_place"
+    obstacle: str | None = "plate"
+    motion: str = "1d"
+    episodes: int = 1
+    seed: int = 0
+    record: str = "session.mcap"
+    ground_truth: bool = False
+    cell: str = "cell0"
+    connect: tuple[str, ...] = ()        # a router or another peer to join (other machines' cells)
+    port: int = 0                        # the session peer's loopback port (0: any free one)
+    planner_mode: str = "adaptive"
+    d_t: float = 0.29
+    d_s: float = 0.037
+    policy: str | None = None
+    clock: str = "lockstep"
+    split_size_mb: float | None = None
+    split_duration_s: float | None = None
+    max_steps: int = 1500
+    extra: dict = field(default_factory=dict)
+
+    def seeds(self) -> list[int]:
+        """Evaluation seeds (never a training seed), as ``twincell eval`` uses them."""
+        from learn.evaluate import eval_seeds
+
+        return eval_seeds(self.seed, self.episodes)
+
+
+def _git_revision() -> str:
+    root = Path(__file__).resolve().parents[1]
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True,
+                               text=True, timeout=5).stdout.strip()
+        return (rev + ("+dirty" if dirty else "")) if rev else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def session_metadata(config: SessionConfig, settings: SessionSettings) -> dict[str, dict[str, str]]:
+    """The log's metadata records: session config, seeds, package versions, source revision, policy."""
+    versions = {}
+    for name in _PACKAGES:
+        try:
+            versions[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    versions["python"] = sys.version.split()[0]
+    policy = {"mode": config.planner_mode}
+    if config.planner_mode != "geometry":
+        from learn.shipped import shipped_policy
+
+        path = Path(config.policy) if config.policy else shipped_policy(config.task)
+        policy.update({"path": str(path), "sha256": _sha256(path)})
+    return {
+        "session": {"config": json.dumps(settings.to_dict(), sort_keys=True), "log_format": LOG_FORMAT_VERSION,
+                    "task": config.task, "obstacle": str(config.obstacle), "motion": config.motion,
+                    "episodes": str(config.episodes), "source": settings.source, "clock": config.clock},
+        "seeds": {"seed": str(config.seed), "episode_seeds": json.dumps(list(settings.seeds))},
+        "versions": versions,
+        "source": {"revision": _git_revision()},
+        "policy": policy,
+    }
+
+
+class _Node:
+    def __init__(self, name: str, argv: list[str], logdir: Path) -> None:
+        self.name = name
+        self.log_path = logdir / f"{name}.log"
+        self._log = open(self.log_path, "w")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE if name == "recorder" else self._log,
+                                     stderr=self._log, env=env, text=True, start_new_session=True)
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def tail(self, lines: int = 6) -> str:
+        self._log.flush()
+        text = self.log_path.read_text(errors="replace").strip().splitlines()
+        return "\n".join(text[-lines:])
+
+    def signal(self, sig: int) -> None:
+        if self.alive():
+            try:
+                os.killpg(self.proc.pid, sig)
+            except ProcessLookupError:
+                pass
+
+    def wait(self, timeout: float) -> int | None:
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+
+def run_session(config: SessionConfig, progress=print) -> dict:
+    """Run the session; returns its summary (episodes, recorder counts, log path). ``progress`` gets one
+    line per event worth telling a person."""
+    if config.episodes < 1:
+        raise ConfigError(f"a session needs at least 1 episode, got {config.episodes}")
+    port = config.port or free_port()
+    hub = f"tcp/127.0.0.1:{port}"
+    node_bus = BusConfig(cell=config.cell, connect=(hub, *config.connect)).to_dict()
+    planner = {"mode": config.planner_mode, "d_t": config.d_t, "d_s": config.d_s, "policy": config.policy}
+    settings = SessionSettings(bus=node_bus, task=config.task, obstacle=config.obstacle, motion=config.motion,
+                               episodes=config.episodes, seeds=tuple(config.seeds()),
+                               source="truth" if config.ground_truth else "perception", planner=planner,
+                               clock=config.clock, max_steps=config.max_steps)
+    record = Path(config.record).resolve()
+    record.parent.mkdir(parents=True, exist_ok=True)
+    logdir = Path(tempfile.mkdtemp(prefix="twincell-session-"))
+    settings_path = logdir / "session.json"
+    settings_path.write_text(json.dumps(settings.to_dict(), indent=2))
+    meta_path = logdir / "metadata.json"
+    meta_path.write_text(json.dumps(session_metadata(config, settings)))
+    from twin.robot import write_urdf
+
+    urdf = Path(write_urdf(str(logdir / "jaka_zu3.urdf")))
+    bus = Bus(BusConfig(cell=config.cell, mode="router", listen=(hub,), connect=config.connect), "session")
+    episodes_sub = bus.subscribe("episode")
+    py = sys.executable
+    nodes: dict[str, _Node] = {}
+    outcomes: list[dict] = []
+    interrupted = False
+    failure: str | None = None
+    try:
+        rec_argv = [py, "-m", "capture.recorder", "--bus", json.dumps(node_bus), "-o", str(record),
+                    "--metadata", str(meta_path), "--attach", str(urdf), "--attach", str(settings_path)]
+        if config.split_size_mb:
+            rec_argv += ["--split-size", str(config.split_size_mb)]
+        if config.split_duration_s:
+            rec_argv += ["--split-duration", str(config.split_duration_s)]
+        nodes["recorder"] = _Node("recorder", rec_argv, logdir)
+        _await(bus, nodes, {"recorder"}, 60.0)
+        workers = ["twin", "planner"] + ([] if config.ground_truth else ["perception"])
+        for name in workers:
+            nodes[name] = _Node(name, [py, "-m", "capture.nodes", name, "--config", str(settings_path)], logdir)
+        _await(bus, nodes, set(workers), 120.0)
+        nodes["plant"] = _Node("plant", [py, "-m", "capture.nodes", "plant", "--config", str(settings_path)], logdir)
+        progress(f"session: {config.task}, obstacle {config.obstacle} {config.motion}, {config.episodes} episode(s), "
+                 f"twin fed by {'the plant (ground truth)' if config.ground_truth else 'perception'}; log {record}")
+        while True:
+            sample = episodes_sub.get(timeout=0.2)
+            if sample is not None:
+                event = bus.decode(sample, EpisodeEvent)
+                if event is not None and not event.start:
+                    row = {"episode": event.header.episode, "seed": event.seed,
+                           "outcome": OUTCOME_NAMES.get(event.outcome, "unknown"), "steps": event.steps,
+                           "seconds": round(event.duration, 2)}
+                    outcomes.append(row)
+                    progress(f"episode {row['episode']}: {row['outcome']} after {row['steps']} steps "
+                             f"({row['seconds']} s of cell time, seed {row['seed']})")
+                    if event.last:
+                        break
+            dead = [n for n in nodes.values() if not n.alive() and n.name != "recorder" and n.proc.returncode != 0]
+            if dead or not nodes["recorder"].alive():
+                who = dead[0] if dead else nodes["recorder"]
+                failure = f"node {who.name} died (exit code {who.proc.returncode}); its last words:\n{who.tail()}"
+                break
+            if not nodes["plant"].alive():
+                break
+    except KeyboardInterrupt:
+        interrupted = True
+        progress("session: interrupted; stopping the nodes and closing the log")
+    finally:
+        summary = _shutdown(nodes, interrupted or failure is not None)
+        episodes_sub.close()
+        bus.close()
+    summary.update({"log": str(record), "episodes": outcomes, "interrupted": interrupted, "failure": failure,
+                    "node_logs": str(logdir)})
+    if failure:
+        progress(f"session: {failure}")
+    return summary
+
+
+def _await(bus: Bus, nodes: dict[str, _Node], names: set[str], timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    missing = set(names)
+    while missing and time.monotonic() < deadline:
+        for name in list(missing):
+            if not nodes[name].alive():
+                raise SessionError(f"node {name} exited while starting (code {nodes[name].proc.returncode}):\n"
+                                   f"{nodes[name].tail()}")
+        missing = bus.wait_for_nodes(missing, timeout=1.0)
+    if missing:
+        raise SessionError(f"nodes {sorted(missing)} did not come up within {timeout:.0f} s")
+
+
+def _shutdown(nodes: dict[str, _Node], abort: bool) -> dict:
+    """Stop the workers (they publish their counts), then the recorder; returns the recorder's summary."""
+    workers = [n for name, n in nodes.items() if name != "recorder"]
+    if abort:
+        for n in workers:
+            n.signal(signal.SIGINT)
+    for n in workers:
+        if n.wait(30.0) is None:
+            n.signal(signal.SIGKILL)
+            n.wait(5.0)
+    summary: dict = {"nodes": {n.name: n.proc.returncode for n in workers}}
+    rec = nodes.get("recorder")
+    if rec is not None:
+        time.sleep(0.5)  # the workers' last messages and counts reach the recorder
+        rec.signal(signal.SIGTERM)
+        try:
+            out, _ = rec.proc.communicate(timeout=60.0)
+        except subprocess.TimeoutExpired:
+            rec.signal(signal.SIGKILL)
+            out, _ = rec.proc.communicate()
+        summary["nodes"]["recorder"] = rec.proc.returncode
+        lines = [line for line in (out or "").splitlines() if line.startswith("{")]
+        summary["recorder"] = json.loads(lines[-1]) if lines else None
+    return summary

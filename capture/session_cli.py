@@ -1,0 +1,90 @@
+"""``twincell session`` and ``twincell demo``: run a live cell session and record it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+__all__ = ["add_session_parsers"]
+
+
+def _positive(value: str) -> int:
+    n = int(value)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
+    return n
+
+
+def add_session_parsers(sub) -> None:
+    from twincell.cli import MOTION_NAMES, OBSTACLE_NAMES, TASK_NAMES, _choice
+
+    p = sub.add_parser("session", help="run a live cell session on Zenoh (plant, perception, twin, planner, recorder)")
+    p.add_argument("--task", type=_choice("task", TASK_NAMES), required=True)
+    p.add_argument("--obstacle", type=_choice("obstacle", OBSTACLE_NAMES), default="plate")
+    p.add_argument("--motion", type=_choice("motion", MOTION_NAMES), default="1d")
+    p.add_argument("--episodes", type=_positive, default=1)
+    p.add_argument("--seed", type=int, default=0, help="episode i runs on evaluation seed i of this seed")
+    p.add_argument("--record", default="session.mcap", help="MCAP log to write (default session.mcap)")
+    p.add_argument("--ground-truth", action="store_true",
+                   help="feed the twin from the plant's true poses instead of perception")
+    p.add_argument("--planner", choices=("adaptive", "pure", "geometry"), default="adaptive")
+    p.add_argument("--d-t", type=float, default=0.29, help="switch distance D_T, m")
+    p.add_argument("--d-s", type=float, default=0.037, help="step size D_S")
+    p.add_argument("--policy", help="policy file (default: the shipped policy of the task)")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep: the plant waits for each command (default); realtime: 20 Hz, late commands hold")
+    p.add_argument("--cell", default="cell0", help="cell name: the key space twincell/<cell>/")
+    p.add_argument("--connect", action="append", default=[], help="also connect to this Zenoh endpoint (a router)")
+    p.add_argument("--split-size", type=float, help="split the log every this many MB")
+    p.add_argument("--split-duration", type=float, help="split the log every this many seconds")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=cmd_session)
+
+    p = sub.add_parser("demo", help="the main job: a recorded Pick and Place session with the moving obstacle")
+    p.add_argument("--episodes", type=_positive, default=3)
+    p.add_argument("--record", default=None, help="log path (default twincell-demo-<time>.mcap here)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_demo)
+
+
+def _config(args: argparse.Namespace):
+    from capture.session import SessionConfig
+
+    return SessionConfig(task=args.task, obstacle=args.obstacle, motion=args.motion, episodes=args.episodes,
+                         seed=args.seed, record=args.record, ground_truth=args.ground_truth, cell=args.cell,
+                         connect=tuple(args.connect), planner_mode=args.planner, d_t=args.d_t, d_s=args.d_s,
+                         policy=args.policy, clock=args.clock, split_size_mb=args.split_size,
+                         split_duration_s=args.split_duration)
+
+
+def _report(summary: dict, as_json: bool) -> int:
+    if as_json:
+        print(json.dumps(summary))
+        return 0 if not summary["failure"] else 1
+    rows = summary["episodes"]
+    counts = {k: sum(r["outcome"] == k for r in rows) for k in ("success", "collision", "overtime", "aborted")}
+    print(f"\n{len(rows)} episode(s): " + ", ".join(f"{v} {k}" for k, v in counts.items() if v))
+    rec = summary.get("recorder") or {}
+    if rec:
+        print(f"log: {summary['log']} ({rec.get('messages', '?')} messages, {rec.get('bytes', 0) / 1e6:.1f} MB, "
+              f"{rec.get('lost', '?')} lost, {rec.get('malformed', '?')} malformed)")
+    print(f"look at it:  rerun mcap convert {summary['log']} -o session.rrd && rerun session.rrd")
+    print(f"node logs:   {summary['node_logs']}")
+    return 0 if not summary["failure"] else 1
+
+
+def cmd_session(args: argparse.Namespace) -> int:
+    from capture.session import run_session
+
+    return _report(run_session(_config(args), progress=(lambda line: None) if args.json else print), args.json)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    import time
+
+    from capture.session import SessionConfig, run_session
+
+    record = args.record or str(Path.cwd() / time.strftime("twincell-demo-%Y%m%d-%H%M%S.mcap"))
+    config = SessionConfig(task="pick_place", obstacle="plate", motion="1d", episodes=args.episodes, record=record)
+    return _report(run_session(config, progress=(lambda line: None) if args.json else print), args.json)
