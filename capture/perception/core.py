@@ -369,7 +369,7 @@ def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> Pe
             pv_d, pu_d = pv[has], pu[has]
             if len(pv_d) < 20:
                 continue
-            stride = int(np.sqrt(len(pv_d) / (6 * config.max_points))) if config.voxel > 0 else 0
+            stride = int(np.sqrt(len(pv_d) / (3 * config.max_points))) if config.voxel > 0 else 0
             if stride > 1:  # a big mask: every stride-th pixel each way is still several per voxel
                 on_grid = (pv_d % stride == 0) & (pu_d % stride == 0)
                 pv_d, pu_d = pv_d[on_grid], pu_d[on_grid]

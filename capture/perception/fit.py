@@ -331,6 +331,19 @@ class Silhouette:
         self.shape = depths.shape
         self.points = (eye[None, None, :] + depths[..., None] * rays[:, None, :]).reshape(-1, 3)
 
+    def narrow(self, model: ObjectModel, theta: np.ndarray, keep: int = 9) -> "Silhouette":
+        """The same rays with only the ``keep`` samples each around where the ray passes nearest to the
+        model at ``theta`` (a refinement moves the model by millimetres: the nearest sample stays there)."""
+        if keep >= self.shape[1]:
+            return self
+        sd = model_sdf(model, self.points, theta[None])[0].reshape(self.shape)
+        first = np.clip(np.argmin(sd, axis=1) - keep // 2, 0, self.shape[1] - keep)
+        idx = first[:, None] + np.arange(keep)[None, :]
+        out = object.__new__(Silhouette)
+        out.n_in, out.weight, out.shape = self.n_in, self.weight, (self.shape[0], keep)
+        out.points = np.take_along_axis(self.points.reshape(*self.shape, 3), idx[..., None], axis=1).reshape(-1, 3)
+        return out
+
     def agreement(self, model: ObjectModel, theta: np.ndarray, tol: float = 0.0025) -> float:
         """Share of the outline's rays that agree with the model at ``theta`` (hit inside, miss outside)."""
         return float((self.residuals(model, theta[None])[0] < tol).mean())
@@ -430,31 +443,38 @@ def view_scores(model: ObjectModel, theta: np.ndarray, points: np.ndarray, point
     that surface (depth within tolerance and the part's colour class)."""
     r = np.abs(model_sdf(model, points, theta))
     inlier = (r < point_tol).mean(axis=1)
-    s, n = model.samples, model.normals
-    sx, sy, sz = s[None, :, 0], s[None, :, 1], s[None, :, 2]
-    nx, ny, nz = n[None, :, 0], n[None, :, 1], n[None, :, 2]
     tilted, part_color = _sample_parts(model)
-    if tilted.any():
+    s, n = model.samples, model.normals  # object frame (S,3)
+    c, si = np.cos(theta[:, 3]), np.sin(theta[:, 3])
+    rz = np.zeros((len(theta), 3, 3))
+    rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = c, -si, si, c, 1.0
+    eye_obj = np.einsum("bji,bj->bi", rz, views.eye[None] - theta[:, :3])  # the camera in each object frame
+    if tilted.any():  # the lever's samples turn with the joint: (B,S,3)
         cj, sj = np.cos(theta[:, 4:5]), np.sin(theta[:, 4:5])
-        sx, sz = np.where(tilted, cj * sx + sj * sz, sx), np.where(tilted, cj * sz - sj * sx, sz)
-        nx, nz = np.where(tilted, cj * nx + sj * nz, nx), np.where(tilted, cj * nz - sj * nx, nz)
-    c, si = np.cos(theta[:, 3:4]), np.sin(theta[:, 3:4])
-    pw = np.stack(np.broadcast_arrays(c * sx - si * sy + theta[:, 0:1], si * sx + c * sy + theta[:, 1:2],
-                                      sz + theta[:, 2:3]), axis=-1)
-    nw = np.stack(np.broadcast_arrays(c * nx - si * ny, si * nx + c * ny, nz + 0 * c), axis=-1)
-    to_eye = views.eye - pw
-    facing = (nw * to_eye).sum(axis=-1) > 0.25 * np.linalg.norm(to_eye, axis=-1)
-    pc = (pw - views.eye) @ views.r_cw.T
-    z = pc[..., 2]
+        s = np.repeat(s[None], len(theta), axis=0)
+        n = np.repeat(n[None], len(theta), axis=0)
+        for arr in (s, n):
+            x, z = arr[..., 0].copy(), arr[..., 2].copy()
+            arr[..., 0] = np.where(tilted, cj * x + sj * z, x)
+            arr[..., 2] = np.where(tilted, cj * z - sj * x, z)
+        facing_dot = np.einsum("bsi,bsi->bs", n, eye_obj[:, None, :] - s)
+    else:
+        facing_dot = eye_obj @ n.T - np.einsum("si,si->s", n, s)[None]
+    # camera frame: pc = R_cw (R_z s + t - eye) = (R_cw R_z) s - R_cw R_z eye_obj
+    m = np.matmul(views.r_cw[None], rz)  # (B,3,3)
+    pc = np.matmul(s, m.transpose(0, 2, 1)) if s.ndim == 3 else np.matmul(s[None], m.transpose(0, 2, 1))
+    pc = pc - np.einsum("bij,bj->bi", m, eye_obj)[:, None, :]
+    x, y, z = pc[..., 0], pc[..., 1], pc[..., 2]
+    facing = facing_dot > 0.25 * np.sqrt(x * x + y * y + z * z)
     zs = np.where(z > 1e-3, z, 1.0)
-    u = np.round(views.k[0, 0] * pc[..., 0] / zs + views.k[0, 2]).astype(np.int64)
-    v = np.round(views.k[1, 1] * pc[..., 1] / zs + views.k[1, 2]).astype(np.int64)
     h, w = views.depth.shape
+    u = np.rint(views.k[0, 0] * x / zs + views.k[0, 2])
+    v = np.rint(views.k[1, 1] * y / zs + views.k[1, 2])
     inside = facing & (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    uc, vc = np.clip(u, 0, w - 1), np.clip(v, 0, h - 1)
-    d_obs = views.depth[vc, uc]
-    cls = views.classes[vc, uc]
-    part_cls = np.array([views.class_ids[c] for c in part_color[0]])[part_color[1]]
+    flat = (np.clip(v, 0, h - 1).astype(np.int64) * w + np.clip(u, 0, w - 1).astype(np.int64))
+    d_obs = np.take(views.depth.reshape(-1), flat)
+    cls = np.take(views.classes.reshape(-1), flat)
+    part_cls = np.array([views.class_ids[c] for c in part_color[0]], np.uint8)[part_color[1]]
     tol = views.tol(z)
     counted = inside & (d_obs > 0) & (d_obs > z - tol)
     confirmed = counted & (np.abs(d_obs - z) < tol) & (cls == part_cls[None])
@@ -521,7 +541,7 @@ def fit_model(model: ObjectModel, points: np.ndarray, point_tol: np.ndarray, vie
     if outline is not None and model.kind == "target":
         radius = float(np.linalg.norm(model.samples, axis=1).max()) + 0.004
         centre = model.pose_matrix(final[0])[:3, 3]
-        sil = Silhouette(views.eye, outline[0], outline[1], centre, radius, weight=SILHOUETTE_WEIGHT)
+        sil = Silhouette(views.eye, outline[0], outline[1], centre, radius, weight=SILHOUETTE_WEIGHT).narrow(model, final[0])
         final = refine_projective(model, points, views.eye, final, 3, silhouette=sil)
         agreement = sil.agreement(model, final[0])  # the outline must fit too: shape, not just surface
     return final[0], score, agreement
@@ -618,17 +638,17 @@ def fit_plate(model: ObjectModel, view: PlateView | None) -> tuple[np.ndarray, f
     thickness = 2 * model.parts[0].size[2]
     local = view.local
     lo, hi = local.min(axis=0), local.max(axis=0)
+    # A side cut by the image border, or by the robot in front, is not the plate's edge: the plate goes on.
+    cut = np.zeros((2, 2), bool)  # [axis, (lo, hi)], judged on the outline's own extremes
+    for axis in range(2):
+        for side, edge in ((0, lo[axis]), (1, hi[axis])):
+            on_side = np.abs(local[:, axis] - edge) < 0.004
+            cut[axis, side] = on_side.any() and view.at_border[on_side].mean() > 0.3
     for axis in range(2):  # a visible side face stretches the outline toward the camera
         if view.eye_local[axis] < lo[axis]:
             lo[axis] += (lo[axis] - view.eye_local[axis]) * thickness / (view.height + thickness) * SIDE_FACE
         elif view.eye_local[axis] > hi[axis]:
             hi[axis] -= (view.eye_local[axis] - hi[axis]) * thickness / (view.height + thickness) * SIDE_FACE
-    # A side cut by the image border, or by the robot in front, is not the plate's edge: the plate goes on.
-    cut = np.zeros((2, 2), bool)  # [axis, (lo, hi)]
-    for axis in range(2):
-        for side, edge in ((0, lo[axis]), (1, hi[axis])):
-            on_side = np.abs(local[:, axis] - edge) < 0.004
-            cut[axis, side] = on_side.any() and view.at_border[on_side].mean() > 0.3
     half = np.asarray(model.parts[0].size[:2])
     seen = hi - lo  # the outline's extent, before any cut side is extended
     best = None

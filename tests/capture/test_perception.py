@@ -141,6 +141,117 @@ def test_models_follow_the_twin():
     assert {"cube", "bicylinder", "drawer_handle", "switch_lever", "button", "push_cube"} <= set(MODELS)
 
 
+# -- registration ----------------------------------------------------------------------------------
+def _theta(model, x=0.40, y=0.02, yaw=0.3, joint=0.0):
+    th = np.array(model.defaults, float)
+    th[0], th[1] = x, y
+    if "yaw" in model.free:
+        th[3] = yaw
+    if "joint" in model.free:
+        th[4] = joint
+    return th
+
+
+EYE = np.array([0.80, -0.50, 0.50])  # the cell's camera
+
+
+def _visible_points(model, theta, rng, sigma=0.0, n=600):
+    """Points where the camera's rays first meet the model (a synthetic depth view), with Gaussian noise
+    of ``sigma`` along each ray, as a D435i's depth noise."""
+    from capture.perception.fit import _body_pose, model_raycast
+
+    aim = model.samples @ _body_pose(model, theta)[:3, :3].T + theta[:3]
+    aim = aim[rng.choice(len(aim), n)] + rng.normal(0, 0.004, (n, 3))
+    dirs = aim - EYE
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    t, _ = model_raycast(model, EYE, dirs, theta[None])
+    hit = np.isfinite(t[0])
+    t = t[0][hit] + rng.normal(0, sigma, hit.sum())
+    return EYE + t[:, None] * dirs[hit]
+
+
+def test_sdf_jacobian_matches_finite_differences():
+    from capture.perception.fit import model_sdf, model_sdf_jac
+
+    rng = np.random.default_rng(0)
+    for model in MODELS.values():
+        theta = np.repeat(_theta(model)[None], 3, axis=0)
+        theta[:, 3] += rng.uniform(-1, 1, 3)
+        theta[:, 4] = rng.uniform(-0.5, 0.5, 3) if "joint" in model.free else 0.0
+        reach = float(np.abs(model.samples).max())
+        pts = theta[0, :3] + rng.uniform(-1.5 * reach, 1.5 * reach, (200, 3))
+        sd, jac = model_sdf_jac(model, pts, theta)
+        np.testing.assert_allclose(sd, model_sdf(model, pts, theta), atol=1e-12)
+        for i in range(5):
+            bumped = theta.copy()
+            bumped[:, i] += 1e-7
+            numeric = (model_sdf(model, pts, bumped) - sd) / 1e-7
+            assert (np.abs(numeric - jac[..., i]) < 1e-4).mean() > 0.99, (model.label, i)
+
+
+def test_raycast_lands_on_the_model_surface():
+    from capture.perception.fit import model_raycast, model_sdf
+
+    rng = np.random.default_rng(1)
+    for model in MODELS.values():
+        theta = _theta(model, joint=0.3)
+        pts = _visible_points(model, theta, rng)
+        assert len(pts) > 300, model.label
+        assert np.abs(model_sdf(model, pts, theta[None])[0]).max() < 1e-9
+        t, _ = model_raycast(model, EYE, np.array([[0.0, 0.0, 1.0]]), theta[None])  # straight up: a miss
+        assert np.isinf(t).all()
+
+
+def test_open3d_icp_recovers_a_displaced_pose():
+    from capture.perception.fit import icp_refine, point_cloud
+
+    rng = np.random.default_rng(2)
+    for label in ("cube", "bicylinder", "drawer_handle", "switch_lever"):
+        model = MODELS[label]
+        truth = _theta(model, joint=0.35)
+        cloud = point_cloud(_visible_points(model, truth, rng, sigma=0.0005, n=400))
+        start = truth.copy()
+        start[:2] += (0.002, -0.0015)
+        start[3] += math.radians(4)
+        start[4] += 0.05 if "joint" in model.free else 0.0
+        got = icp_refine(model, cloud, start)
+        assert np.linalg.norm(got[:2] - truth[:2]) < 0.0006, label
+        assert abs(got[3] - truth[3]) < math.radians(1.0), label
+        assert abs(got[4] - truth[4]) < 0.02, label
+        assert got[2] == truth[2]  # a fixed parameter stays fixed
+
+
+def test_projective_refinement_has_no_noise_bias():
+    """Depth noise runs along the camera rays; fitting each point along its own ray keeps the bicylinder's
+    yaw unbiased where nearest-surface residuals pull it toward the far side."""
+    from capture.perception.fit import refine_projective
+
+    model = MODELS["bicylinder"]
+    errors = []
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        truth = _theta(model, yaw=rng.uniform(-1.5, 1.5))
+        pts = _visible_points(model, truth, rng, sigma=0.0018, n=700)
+        start = truth.copy()
+        start[:2] += rng.normal(0, 0.001, 2)
+        start[3] += math.radians(3)
+        got = refine_projective(model, pts, EYE, start[None], 6)[0]
+        errors.append(math.degrees((got[3] - truth[3] + math.pi / 2) % math.pi - math.pi / 2))
+        assert np.linalg.norm(got[:2] - truth[:2]) < 0.001
+    assert abs(np.mean(errors)) < 0.6 and np.median(np.abs(errors)) < 1.2, errors
+
+
+def test_least_unseen_plate_wins_a_near_tie():
+    from capture.perception.core import _prefer_compact_plate
+
+    scores = {"plate": 0.80, "plate-large": 0.83, "bar": 0.50}
+    _prefer_compact_plate(scores, {"plate": 0.07, "plate-large": 0.17, "bar": 0.2})
+    assert max(scores, key=scores.get) == "plate" and scores["plate"] == 0.80
+    scores = {"plate": 0.55, "plate-large": 0.83}  # a plate cannot explain a large plate's view
+    _prefer_compact_plate(scores, {"plate": 0.0, "plate-large": 0.02})
+    assert max(scores, key=scores.get) == "plate-large"
+
+
 # -- rendered scenes ---------------------------------------------------------------------------
 def _assert_targets(report):
     assert report["label_accuracy"] >= 0.99, report["objects"]
@@ -153,6 +264,7 @@ def _assert_targets(report):
 @pytest.mark.parametrize("task, obstacle, motion, seed", [
     ("pick_place", "plate", "1d", 0), ("drawer_open", "bar", "2d", 11), ("light_switch", "plate", "3d", 11),
     ("button_press", "plate-large", "1d", 11), ("cube_push", "plate", "2d", 11),
+    ("pick_place", "plate", "3d", 1005),  # the plate passes under the gripper, partly hidden by the arm
 ])
 def test_every_task_meets_the_targets_on_noisy_moving_frames(task, obstacle, motion, seed):
     report = evaluate(EvalConfig(task=task, obstacle=obstacle, motion=motion, frames=8, frames_per_seed=4, seed=seed,
