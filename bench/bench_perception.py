@@ -10,7 +10,9 @@ Stages (each frame's time is split by timing the core's stage functions; ``other
 ``mask`` (world heights, workspace, robot exclusion, colour classes, depth edges: ``core._masks``),
 ``cloud`` (each mask's Open3D cloud, voxel-thinned: ``core._cloud``), ``registration`` (global search,
 Open3D ICP, outline refinement and the plate fits), ``labels`` (the top-10 view scores per model).
-The per-frame figures are medians over the frames; ``fps`` is frames over total time.
+The per-frame figures are medians over the frames; ``fps`` is frames over total time; the ``cpu`` figures
+are the same from this process's CPU time (other load on a shared machine inflates wall-clock time, not
+these). Open3D's ICP runs on OpenMP threads: ``OMP_NUM_THREADS=1`` is faster for these small clouds.
 """
 
 from __future__ import annotations
@@ -84,13 +86,14 @@ def measure(frames, config: PerceptionConfig, repeat: int) -> dict:
     perceive(frames[0][0], config, exclude_boxes=frames[0][1])  # warm-up (ray cache, model clouds)
     clock = _StageClock()
     try:
-        times, stages = [], defaultdict(list)
+        times, cpu, stages = [], [], defaultdict(list)
         for _ in range(repeat):
             for frame, boxes in frames:
                 clock.take()
-                t0 = time.perf_counter()
+                c0, t0 = time.process_time(), time.perf_counter()
                 perceive(frame, config, exclude_boxes=boxes)
                 dt = time.perf_counter() - t0
+                cpu.append(time.process_time() - c0)
                 spent = clock.take()
                 times.append(dt)
                 for stage in STAGES:
@@ -98,9 +101,11 @@ def measure(frames, config: PerceptionConfig, repeat: int) -> dict:
                 stages["other"].append(dt - sum(spent.values()))
     finally:
         clock.close()
-    t = np.asarray(times)
+    t, c = np.asarray(times), np.asarray(cpu)
     return {"fps": float(1.0 / t.mean()), "ms_median": float(np.median(t) * 1e3),
             "ms_p95": float(np.percentile(t, 95) * 1e3), "ms_max": float(t.max() * 1e3),
+            "cpu_ms_median": float(np.median(c) * 1e3), "cpu_ms_p95": float(np.percentile(c, 95) * 1e3),
+            "cpu_fps": float(1.0 / c.mean()),
             "stages_ms": {k: float(np.median(v) * 1e3) for k, v in stages.items()}}
 
 
@@ -117,24 +122,28 @@ def main(argv=None) -> int:
     config = PerceptionConfig()
     rows = {task: measure(_frames(task, args.frames, args.motion, args.seed), config, args.repeat) for task in TASKS}
     all_fps = float(len(TASKS) / sum(1.0 / r["fps"] for r in rows.values()))
+    all_cpu_fps = float(len(TASKS) / sum(1.0 / r["cpu_fps"] for r in rows.values()))
     all_ms = {k: float(np.mean([r["stages_ms"][k] for r in rows.values()])) for k in (*STAGES, "other")}
-    report = {"fps": all_fps, "target_fps": TARGET_FPS, "goal_fps": GOAL_FPS, "tasks": rows, "stages_ms": all_ms,
+    report = {"fps": all_fps, "cpu_fps": all_cpu_fps, "target_fps": TARGET_FPS, "goal_fps": GOAL_FPS, "tasks": rows, "stages_ms": all_ms,
               "width": 640, "height": 480, "motion": args.motion}
     if args.json:
         print(json.dumps(report))
     else:
         print(f"perception on 640x480 noisy frames, {args.frames} frames x {args.repeat} per task, {args.motion} motion "
               "(rendering not timed)")
-        head = "  ".join(f"{k:>6}" for k in (*STAGES, "other"))
-        print(f"  {'task':<14}{'fps':>7}  {'median':>7} {'p95':>7} {'max':>7} ms   stage medians (ms): {head}")
+        head = " ".join(f"{k:>12}" for k in (*STAGES, "other"))
+        print(f"  {'task':<14}{'fps':>6} {'median':>7} {'p95':>6} {'max':>6}  cpu: {'fps':>5} {'median':>6} {'p95':>5}"
+              f"   stage medians (ms): {head}")
         for task, r in rows.items():
-            st = "  ".join(f"{r['stages_ms'][k]:>6.1f}" for k in (*STAGES, "other"))
-            print(f"  {task:<14}{r['fps']:>7.1f}  {r['ms_median']:>7.1f} {r['ms_p95']:>7.1f} {r['ms_max']:>7.1f}"
-                  f"                         {st}")
+            st = " ".join(f"{r['stages_ms'][k]:>12.1f}" for k in (*STAGES, "other"))
+            print(f"  {task:<14}{r['fps']:>6.1f} {r['ms_median']:>7.1f} {r['ms_p95']:>6.1f} {r['ms_max']:>6.1f}       "
+                  f"{r['cpu_fps']:>5.1f} {r['cpu_ms_median']:>6.1f} {r['cpu_ms_p95']:>5.1f}                       {st}")
         verdict = "meets" if all_fps >= TARGET_FPS else "misses"
-        st = "  ".join(f"{all_ms[k]:>6.1f}" for k in (*STAGES, "other"))
-        print(f"  {'all tasks':<14}{all_fps:>7.1f}  ({verdict} the {TARGET_FPS:.0f} fps target; goal {GOAL_FPS:.0f})"
-              f"                 {st}")
+        st = " ".join(f"{all_ms[k]:>12.1f}" for k in (*STAGES, "other"))
+        print(f"  {'all tasks':<14}{all_fps:>6.1f}                      {all_cpu_fps:>5.1f}"
+              f"                                     {st}")
+        print(f"  ({verdict} the {TARGET_FPS:.0f} fps target; goal {GOAL_FPS:.0f}; ms are wall-clock medians, cpu: this "
+              "process's CPU time, which other load on the machine does not inflate)")
     return 0
 
 

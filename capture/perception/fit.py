@@ -209,9 +209,11 @@ def model_sdf_jac(model: ObjectModel, points: np.ndarray, theta: np.ndarray) -> 
     return best, jac
 
 
-def model_raycast(model: ObjectModel, eye: np.ndarray, dirs: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def model_raycast(model: ObjectModel, eye: np.ndarray, dirs: np.ndarray, theta: np.ndarray,
+                  normals: bool = False):
     """Where the rays ``eye + t * dirs`` (dirs (N,3) unit) first enter the model at each of the B parameter
-    rows: (t (B, N), inf where a ray misses; |cos| of the angle between the ray and the surface normal there)."""
+    rows: t (B, N), inf where a ray misses, and |cos| of the angle between the ray and the surface normal
+    there; with ``normals``, also the outward unit normals (B, N, 3) in the world."""
     c, s = np.cos(theta[:, 3:4]), np.sin(theta[:, 3:4])
     ex, ey, ez = eye[0] - theta[:, 0:1], eye[1] - theta[:, 1:2], eye[2] - theta[:, 2:3]  # (B,1)
     dx, dy, dz = dirs[None, :, 0], dirs[None, :, 1], dirs[None, :, 2]
@@ -219,6 +221,7 @@ def model_raycast(model: ObjectModel, eye: np.ndarray, dirs: np.ndarray, theta: 
     vx, vy, vz = c * dx + s * dy, c * dy - s * dx, dz + 0 * c  # directions in the object frame (B,N)
     best = np.full(np.broadcast_shapes(vx.shape, ox.shape), np.inf)
     cos = np.ones_like(best)
+    nrm = [np.zeros_like(best), np.zeros_like(best), np.ones_like(best)] if normals else None
     for part in model.parts:
         if part.tilted:
             cj, sj = np.cos(theta[:, 4:5]), np.sin(theta[:, 4:5])
@@ -229,16 +232,20 @@ def model_raycast(model: ObjectModel, eye: np.ndarray, dirs: np.ndarray, theta: 
         ax, ay, az = ax - part.center[0], ay - part.center[1], az - part.center[2]
         with np.errstate(divide="ignore", invalid="ignore"):
             if part.shape == "box":
-                lo, hi, cos_in = None, None, None
-                for o, w, h in ((ax, wx, part.size[0]), (ay, wy, part.size[1]), (az, wz, part.size[2])):
+                lo = hi = cos_in = axis_in = None
+                for k, (o, w, h) in enumerate(((ax, wx, part.size[0]), (ay, wy, part.size[1]), (az, wz, part.size[2]))):
                     w = np.where(np.abs(w) < 1e-12, 1e-12, w)
                     t1, t2 = (-h - o) / w, (h - o) / w
                     near, far = np.minimum(t1, t2), np.maximum(t1, t2)
                     if lo is None:
-                        lo, hi, cos_in = near, far, np.abs(w)
+                        lo, hi, cos_in, axis_in = near, far, np.abs(w), np.zeros(near.shape, np.int8)
                     else:
-                        cos_in = np.where(near > lo, np.abs(w), cos_in)
+                        later = near > lo
+                        cos_in = np.where(later, np.abs(w), cos_in)
+                        axis_in = np.where(later, k, axis_in)
                         lo, hi = np.maximum(lo, near), np.minimum(hi, far)
+                if normals:  # the entry face faces the ray: -sign(w) along its axis
+                    part_n = [np.where(axis_in == k, -np.sign(w), 0.0) for k, w in enumerate((wx, wy, wz))]
             else:
                 r, h = part.size[0], part.size[1]
                 qa = wx * wx + wy * wy
@@ -254,15 +261,23 @@ def model_raycast(model: ObjectModel, eye: np.ndarray, dirs: np.ndarray, theta: 
                 near, far = np.minimum(t1, t2), np.maximum(t1, t2)
                 side = s1 > near
                 lo, hi = np.maximum(s1, near), np.minimum(s2, far)
-                hx, hy = ax + s1 * wx, ay + s1 * wy
-                cos_side = np.abs(hx * wx + hy * wy) / r
-                cos_in = np.where(side, cos_side, np.abs(wz))
+                hx, hy = (ax + s1 * wx) / r, (ay + s1 * wy) / r
+                cos_in = np.where(side, np.abs(hx * wx + hy * wy), np.abs(wz))
+                if normals:
+                    part_n = [np.where(side, hx, 0.0), np.where(side, hy, 0.0), np.where(side, 0.0, -np.sign(wz))]
         hit = (hi >= lo) & (lo > 0)
         t = np.where(hit, lo, np.inf)
         nearer = t < best
         best = np.where(nearer, t, best)
         cos = np.where(nearer, cos_in, cos)
-    return best, cos
+        if normals:
+            if part.tilted:  # part frame to object frame: R_y(joint)
+                part_n = [cj * part_n[0] + sj * part_n[2], part_n[1], cj * part_n[2] - sj * part_n[0]]
+            nrm = [np.where(nearer, new, old) for new, old in zip(part_n, nrm)]
+    if not normals:
+        return best, cos
+    world = np.stack([c * nrm[0] - s * nrm[1], s * nrm[0] + c * nrm[1], nrm[2]], axis=-1)
+    return best, cos, world
 
 
 def refine_projective(model: ObjectModel, points: np.ndarray, eye: np.ndarray, theta: np.ndarray, iterations: int,
@@ -270,27 +285,31 @@ def refine_projective(model: ObjectModel, points: np.ndarray, eye: np.ndarray, t
     """Robust Gauss-Newton over projective residuals: each point against the model surface along its own
     camera ray (the depth noise's direction), projected on the surface normal, plus the outline's rays.
     Unlike the nearest-surface distance, a point that the depth noise pushed off an edge keeps its own
-    surface: no bias toward the far side. Points whose ray misses the model do not count."""
+    surface: no bias toward the far side. Points whose ray misses the model do not count. The Jacobian is
+    exact: moving the surface by v at the ray's hit point h changes the residual by n . v."""
     theta = theta.copy()
     free = model.free_index
     nf = len(free)
     offset = points - eye
     t_obs = np.linalg.norm(offset, axis=1)
     dirs = offset / t_obs[:, None]
-    h = 1e-5
     lo, hi = model.joint_range
+    tilted = any(p.tilted for p in model.parts)
     for _ in range(iterations):
-        stack = np.repeat(theta[None], nf + 1, axis=0)
-        for k, idx in enumerate(free):
-            stack[k + 1, :, idx] += h
-        flat = stack.reshape(-1, 5)
-        t_model, cos = model_raycast(model, eye, dirs, flat)
-        r_all = (t_obs[None] - t_model).reshape(nf + 1, len(theta), -1)  # along the ray
-        ok = np.all(np.isfinite(r_all), axis=0)  # rays that hit the model at every probe
-        # on the normal (the same cosine for every probe, so that the Jacobian is that of the ray residual)
-        r_all = np.where(ok[None], r_all, 0.0) * cos.reshape(nf + 1, len(theta), -1)[0][None]
-        r = r_all[0]
-        jac = np.moveaxis((r_all[1:] - r) / h, 0, -1)
+        t_model, cos, n = model_raycast(model, eye, dirs, theta, normals=True)
+        ok = np.isfinite(t_model)
+        r = np.where(ok, t_obs[None] - t_model, 0.0) * cos
+        h = eye[None, None, :] + np.where(ok, t_model, 0.0)[..., None] * dirs[None]  # hit points (B,N,3)
+        rel = h - theta[:, None, :3]
+        c, s = np.cos(theta[:, 3:4]), np.sin(theta[:, 3:4])
+        jac = np.stack([n[..., 0], n[..., 1], n[..., 2],
+                        n[..., 1] * rel[..., 0] - n[..., 0] * rel[..., 1],  # about world z through the origin
+                        # about the lever's y axis (R_z(yaw) e_y) through the pivot: n . (a x rel)
+                        n[..., 0] * (c * rel[..., 2]) + n[..., 1] * (s * rel[..., 2])
+                        - n[..., 2] * (c * rel[..., 0] + s * rel[..., 1])], axis=-1)
+        if not tilted:  # the joint moves tilted parts only (a model is all tilted or all not: see _rigid)
+            jac[..., 4] = 0.0
+        jac = jac[..., free]
         if silhouette is not None:
             rs, js = silhouette.residuals_jac(model, theta)
             r = np.concatenate([r, silhouette.weight * rs], axis=1)
@@ -305,8 +324,8 @@ def refine_projective(model: ObjectModel, points: np.ndarray, eye: np.ndarray, t
         lin = [i for i, idx in enumerate(free) if idx < 3]
         ang = [i for i, idx in enumerate(free) if idx >= 3]
         if lin:
-            n = np.linalg.norm(step[:, lin], axis=1, keepdims=True)
-            step[:, lin] *= np.minimum(1.0, 0.005 / np.maximum(n, 1e-12))
+            norm = np.linalg.norm(step[:, lin], axis=1, keepdims=True)
+            step[:, lin] *= np.minimum(1.0, 0.005 / np.maximum(norm, 1e-12))
         if ang:
             step[:, ang] = np.clip(step[:, ang], -0.1, 0.1)
         theta[:, free] += step
@@ -336,8 +355,11 @@ class Silhouette:
         model at ``theta`` (a refinement moves the model by millimetres: the nearest sample stays there)."""
         if keep >= self.shape[1]:
             return self
-        sd = model_sdf(model, self.points, theta[None])[0].reshape(self.shape)
-        first = np.clip(np.argmin(sd, axis=1) - keep // 2, 0, self.shape[1] - keep)
+        # every third sample first (a distance field changes by at most the step between samples), then
+        # the nearest of that sample and its two neighbours
+        coarse = self.points.reshape(*self.shape, 3)[:, ::3]
+        sd = model_sdf(model, coarse.reshape(-1, 3), theta[None])[0].reshape(coarse.shape[:2])
+        first = np.clip(3 * np.argmin(sd, axis=1) - keep // 2, 0, self.shape[1] - keep)
         idx = first[:, None] + np.arange(keep)[None, :]
         out = object.__new__(Silhouette)
         out.n_in, out.weight, out.shape = self.n_in, self.weight, (self.shape[0], keep)
