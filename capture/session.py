@@ -19,7 +19,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 
@@ -60,7 +60,7 @@ class SessionConfig:
     split_size_mb: float | None = None
     split_duration_s: float | None = None
     max_steps: int = 1500
-    extra: dict = field(default_factory=dict)
+    record_images: bool = True           # False: every topic but the camera's colour and depth (long runs)
 
     def seeds(self) -> list[int]:
         """Evaluation seeds (never a training seed), as ``twincell eval`` uses them."""
@@ -145,9 +145,10 @@ class _Node:
             return None
 
 
-def run_session(config: SessionConfig, progress=print) -> dict:
+def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
     """Run the session; returns its summary (episodes, recorder counts, log path). ``progress`` gets one
-    line per event worth telling a person."""
+    line per event worth telling a person; ``on_running`` (tests, tools) gets {node: pid} once the plant
+    has started."""
     if config.episodes < 1:
         raise ConfigError(f"a session needs at least 1 episode, got {config.episodes}")
     port = config.port or free_port()
@@ -178,6 +179,11 @@ def run_session(config: SessionConfig, progress=print) -> dict:
     try:
         rec_argv = [py, "-m", "capture.recorder", "--bus", json.dumps(node_bus), "-o", str(record),
                     "--metadata", str(meta_path), "--attach", str(urdf), "--attach", str(settings_path)]
+        if not config.record_images:
+            from capture.messages import TOPICS
+
+            rec_argv += ["--topics", *[t for t in TOPICS if t not in ("camera/color", "camera/depth", "stats")],
+                         "stats/**"]
         if config.split_size_mb:
             rec_argv += ["--split-size", str(config.split_size_mb)]
         if config.split_duration_s:
@@ -189,6 +195,8 @@ def run_session(config: SessionConfig, progress=print) -> dict:
             nodes[name] = _Node(name, [py, "-m", "capture.nodes", name, "--config", str(settings_path)], logdir)
         _await(bus, nodes, set(workers), 120.0)
         nodes["plant"] = _Node("plant", [py, "-m", "capture.nodes", "plant", "--config", str(settings_path)], logdir)
+        if on_running is not None:
+            on_running({name: n.proc.pid for name, n in nodes.items()})
         progress(f"session: {config.task}, obstacle {config.obstacle} {config.motion}, {config.episodes} episode(s), "
                  f"twin fed by {'the plant (ground truth)' if config.ground_truth else 'perception'}; log {record}")
         while True:

@@ -38,6 +38,8 @@ def add_session_parsers(sub) -> None:
     p.add_argument("--connect", action="append", default=[], help="also connect to this Zenoh endpoint (a router)")
     p.add_argument("--split-size", type=float, help="split the log every this many MB")
     p.add_argument("--split-duration", type=float, help="split the log every this many seconds")
+    p.add_argument("--skip-images", action="store_true",
+                   help="record every topic but the camera's colour and depth (about 2 MB a frame)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=cmd_session)
 
@@ -55,7 +57,7 @@ def _config(args: argparse.Namespace):
                          seed=args.seed, record=args.record, ground_truth=args.ground_truth, cell=args.cell,
                          connect=tuple(args.connect), planner_mode=args.planner, d_t=args.d_t, d_s=args.d_s,
                          policy=args.policy, clock=args.clock, split_size_mb=args.split_size,
-                         split_duration_s=args.split_duration)
+                         split_duration_s=args.split_duration, record_images=not args.skip_images)
 
 
 def _report(summary: dict, as_json: bool) -> int:

@@ -27,6 +27,7 @@ class PerceptionNodeConfig:
     cell: str = "cell0"
     clear_frames: int = 3
     link_margin: float = 0.01  # m the robot's link boxes grow by before they are cut out
+    hand_radius: float = 0.04  # m around the TCP where an unknown blob is what the gripper holds
 
     def perception_config(self, width: int, height: int) -> PerceptionConfig:
         return PerceptionConfig(width=width, height=height)
@@ -127,7 +128,20 @@ class PerceptionCore:
                 return PerceptionResult([], [], f"bad frame: {exc}"), {}
         frame = CameraFrame(color=color, depth=depth, intrinsics=np.asarray(k.K, float).reshape(3, 3),
                             camera_pose=poses["camera"])
-        return perceive(frame, self._configs[key], exclude_boxes=link_boxes(poses, self.config.link_margin)), poses
+        result = perceive(frame, self._configs[key], exclude_boxes=link_boxes(poses, self.config.link_margin))
+        return self._not_in_hand(result, poses), poses
+
+    def _not_in_hand(self, result: PerceptionResult, poses: dict[str, np.ndarray]) -> PerceptionResult:
+        """Drop unknown objects at the gripper: a part it holds, cut up by the fingers' boxes, scores low
+        against every model, and anything else that close to the fingers touches them already."""
+        from planning.zu3 import TCP_OFFSET
+
+        if "gripper_base" not in poses or not result.unknown:
+            return result
+        g = poses["gripper_base"]
+        tcp = g[:3, 3] + g[:3, 2] * TCP_OFFSET
+        keep = [u for u in result.unknown if np.linalg.norm(np.asarray(u.centroid) - tcp) > self.config.hand_radius]
+        return PerceptionResult(result.detections, keep, result.reason)
 
     def _poses(self, result: PerceptionResult, t: float) -> PosesInFrame:
         from scipy.spatial.transform import Rotation

@@ -117,10 +117,10 @@ class PlantCore:
             self._q_target = np.clip(np.asarray(command.joint_targets, float), zu3.LOWER, zu3.UPPER)
             self._gripper_open = bool(command.gripper_open)
             executed = command_sequence
-        self.state = self.cell.step(self._q_target, self._gripper_open)
-        out = self._observe(executed)
-        s = self.state
-        if s.success or s.collided or s.step >= self.config.max_steps:
+        self.state = s = self.cell.step(self._q_target, self._gripper_open)
+        final = s.success or s.collided or s.step >= self.config.max_steps
+        out = self._observe(executed, final)
+        if final:
             self.done = True
             self.outcome = (EpisodeOutcome.EPISODE_OUTCOME_SUCCESS if s.success else
                             EpisodeOutcome.EPISODE_OUTCOME_COLLISION if s.collided else
@@ -137,7 +137,7 @@ class PlantCore:
                              seed=self.cell.seed, outcome=outcome, steps=s.step, duration=s.time, last=self._last)
         return Output("episode", event, n)
 
-    def _observe(self, executed: int | None) -> list[Output]:
+    def _observe(self, executed: int | None, final: bool = False) -> list[Output]:
         s, ep, t = self.state, self.episode, self.state.time
         out = []
         frame = self._camera.read() if self._camera is not None and camera_tick(s.step, self.config.camera_hz) else None
@@ -147,7 +147,7 @@ class PlantCore:
         out.append(Output("robot/state", RobotState(
             header=header(n, t, ep, inputs), step=s.step, joint_positions=s.qpos.tolist(),
             gripper_width=s.gripper_width, gripper_open=self._gripper_open, executed_command=executed is not None,
-            camera_sequence=camera_seq), n))
+            camera_sequence=camera_seq, final=final), n))
         if frame is not None:
             h, w = frame.depth.shape
             out.append(Output("camera/color", color_image(frame.color, t), self.seq.next("camera/color")))

@@ -2,7 +2,8 @@
 area, as a real twin knows them from CAD) and takes everything that moves from its inputs: the arm
 from the robot state, the target and the obstacle from the detections (perception's, or the plant's
 true poses with ``--ground-truth``). Never from the plant's own state. It computes D_ro, D_gt, D_gp and
-the stage, and says how old its view is.
+the stage, and says how old its view is. A grabbed part that the fingers hide moves with the gripper,
+as a twin attaches what its robot holds.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 
 from capture.cores.convert import Output, Sequencer, from_matrix, header, matrix
 from capture.messages import Detections, EpisodeEvent, RobotState, SceneUpdate, TwinState, topic_key
+from planning.kinematics import tcp_pose
 from twin.cell import Cell, CellConfig
 from twincell.errors import ConfigError
 
@@ -63,6 +65,7 @@ class TwinCore:
         self.cell.reset(int(event.seed))
         self._target_label = world.get("target_label") or self.cell.task.target_label
         self._target = self._obstacle = None
+        self._held: np.ndarray | None = None  # the target's pose in the TCP frame while grabbed
         self._seen_at: float | None = None
 
     def update(self, robot: tuple[RobotState, int], detections: tuple[Detections, int] | None) -> list[Output]:
@@ -82,8 +85,13 @@ class TwinCore:
                     self._obstacle, obstacle_seen = from_matrix(det.pose), True
             self._seen_at = d.header.stamp
             halt, halt_reason = d.halt, d.halt_reason
-        s = self.cell.sync(np.asarray(r.joint_positions, float), r.gripper_width, r.gripper_open, self._obstacle,
-                           self._target)
+        q = np.asarray(r.joint_positions, float)
+        tcp = tcp_pose(q)
+        if not target_seen and self._held is not None and not r.gripper_open:
+            # The part in the gripper is hidden by the fingers: it moves with the gripper.
+            self._target = tcp @ self._held
+        s = self.cell.sync(q, r.gripper_width, r.gripper_open, self._obstacle, self._target)
+        self._held = np.linalg.inv(tcp) @ s.target_pose if (self.cell.task.grasp and s.manipulated) else None
         n = self.seq.next("twin/state")
         msg = TwinState(
             header=header(n, t, self.episode, inputs), step=r.step, tcp_pose=matrix(s.tcp_pose),

@@ -24,6 +24,7 @@ def main(ctx: NodeContext) -> None:
     robots: list[tuple] = []   # robot states that name a frame, in order
     started: set[int] = set()
     last_episode = None
+    finished: set[int] = set()   # episodes whose final robot state has come
     while not ctx.stop.is_set():
         sample = sub.get(timeout=0.2)
         if sample is None:
@@ -40,6 +41,8 @@ def main(ctx: NodeContext) -> None:
         elif suffix == "robot/state":
             if msg.camera_sequence:
                 robots.append((msg, sample.sequence))
+            if msg.final:
+                finished.add(msg.header.episode)
         else:
             store = parts[suffix]
             store[sample.sequence] = (msg, sample.sequence)
@@ -59,6 +62,6 @@ def main(ctx: NodeContext) -> None:
             if robot.header.episode != core.episode:
                 core.start_episode(robot.header.episode)
             ctx.publish(core.process(robot.header.episode, *have, tf))
-        if last_episode is not None and not robots:
+        if last_episode is not None and last_episode in finished and not robots:
             return
 

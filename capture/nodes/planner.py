@@ -28,6 +28,7 @@ def main(ctx: NodeContext) -> None:
     robots: dict[tuple[int, int], tuple] = {}  # (episode, step) -> (robot state, sequence)
     twins: list[tuple] = []
     last_episode, halted = None, False
+    finished: set[int] = set()
     while not ctx.stop.is_set():
         sample = sub.get(timeout=0.2)
         if sample is None:
@@ -57,6 +58,9 @@ def main(ctx: NodeContext) -> None:
             if robot is None:
                 break
             twins.pop(0)
+            if robot[0].final:  # the episode is over: nothing to command
+                finished.add(episode)
+                continue
             if twin[0].halt != halted:
                 halted = twin[0].halt
                 log(ctx.name, f"episode {episode} step {twin[0].step}: " +
@@ -64,5 +68,5 @@ def main(ctx: NodeContext) -> None:
             ctx.publish(core.decide(twin, robot))
             for key in [k for k in robots if k[0] < episode or (k[0] == episode and k[1] < twin[0].step)]:
                 del robots[key]
-        if last_episode is not None and core.episode == last_episode and not twins:
+        if last_episode is not None and last_episode in finished:
             return

@@ -28,6 +28,7 @@ def main(ctx: NodeContext) -> None:
     by_camera: dict[int, tuple] = {}
     by_robot_seq: dict[int, tuple] = {}
     last_episode, late = None, 0
+    finished: set[int] = set()
     wait = s.perception_timeout if s.clock == "lockstep" else 0.2
     while not ctx.stop.is_set():
         sample = sub.get(timeout=0.05)
@@ -73,5 +74,7 @@ def main(ctx: NodeContext) -> None:
             latest = det
             pending.pop(0)
             ctx.publish(core.update((robot, r_seq), det))
-        if last_episode is not None and not pending and core.episode == last_episode:
+            if robot.final:
+                finished.add(episode)
+        if last_episode is not None and last_episode in finished:
             return

@@ -8,7 +8,7 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class RobotState(_message.Message):
-    __slots__ = ("header", "step", "joint_positions", "gripper_width", "gripper_open", "executed_command", "camera_sequence")
+    __slots__ = ("header", "step", "joint_positions", "gripper_width", "gripper_open", "executed_command", "camera_sequence", "final")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     STEP_FIELD_NUMBER: _ClassVar[int]
     JOINT_POSITIONS_FIELD_NUMBER: _ClassVar[int]
@@ -16,6 +16,7 @@ class RobotState(_message.Message):
     GRIPPER_OPEN_FIELD_NUMBER: _ClassVar[int]
     EXECUTED_COMMAND_FIELD_NUMBER: _ClassVar[int]
     CAMERA_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    FINAL_FIELD_NUMBER: _ClassVar[int]
     header: _header_pb2.Header
     step: int
     joint_positions: _containers.RepeatedScalarFieldContainer[float]
@@ -23,7 +24,8 @@ class RobotState(_message.Message):
     gripper_open: bool
     executed_command: bool
     camera_sequence: int
-    def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., step: _Optional[int] = ..., joint_positions: _Optional[_Iterable[float]] = ..., gripper_width: _Optional[float] = ..., gripper_open: _Optional[bool] = ..., executed_command: _Optional[bool] = ..., camera_sequence: _Optional[int] = ...) -> None: ...
+    final: bool
+    def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., step: _Optional[int] = ..., joint_positions: _Optional[_Iterable[float]] = ..., gripper_width: _Optional[float] = ..., gripper_open: _Optional[bool] = ..., executed_command: _Optional[bool] = ..., camera_sequence: _Optional[int] = ..., final: _Optional[bool] = ...) -> None: ...
 
 class RobotCommand(_message.Message):
     __slots__ = ("header", "for_step", "joint_targets", "gripper_open", "hold")

@@ -1,0 +1,162 @@
+"""The session's cores without a bus: the plant, the twin and the planner on each other's messages."""
+
+import numpy as np
+import pytest
+
+from capture.cores.convert import from_matrix, image_array, matrix
+from capture.cores.perception import PerceptionCore
+from capture.cores.plant import PlantConfig, PlantCore, camera_tick
+from capture.cores.planner import PlannerConfig, PlannerCore
+from capture.cores.twin_update import TwinConfig, TwinCore
+from capture.messages import EpisodeOutcome, PlannerMode, RawImage, TwinState
+from learn.envs import TRAIN_SEED_LIMIT
+
+SEED = TRAIN_SEED_LIMIT + 1  # an evaluation seed: button_press succeeds in 49 steps
+
+
+def _by(outputs):
+    return {o.suffix: o for o in outputs}
+
+
+def _direct(state, step) -> TwinState:
+    """A twin state that is exactly the plant's own state."""
+    return TwinState(step=step, tcp_pose=matrix(state.tcp_pose), grasp_pose=matrix(state.grasp_pose),
+                     target_pose=matrix(state.target_pose), goal_position=state.goal_position.tolist(),
+                     has_obstacle=True, obstacle_pose=matrix(state.obstacle_pose), d_ro=state.d_ro, d_gt=state.d_gt,
+                     d_gp=state.d_gp, stage=state.stage, target_seen=True)
+
+
+def test_camera_ticks_at_12_of_20_hz():
+    ticks = [k for k in range(20) if camera_tick(k, 12.0)]
+    assert ticks[:7] == [0, 2, 4, 5, 7, 9, 10] and len(ticks) == 12
+
+
+def test_planner_core_on_the_plant_reproduces_the_training_environment():
+    """The live planner is the code evaluation runs: fed the plant's state, it makes the same episode."""
+    import dataclasses
+
+    from learn.envs import EnvConfig, TwinCellEnv
+    from learn.evaluate import run_policy_episode
+    from learn.policy import load_policy
+    from learn.shipped import shipped_policy
+    from twin.cell import Cell
+
+    task = "button_press"
+    policy = load_policy(shipped_policy(task), task)
+    expected = run_policy_episode(TwinCellEnv(EnvConfig(task=task)), policy, SEED)
+    plant = PlantCore(PlantConfig(task=task, camera=False))
+    plant.cell = Cell(dataclasses.replace(plant.config.cell_config(), distance_noise=0.005))  # the env's D_n
+    planner = PlannerCore(PlannerConfig(task=task), policy=policy)
+    out = plant.start_episode(0, SEED)
+    planner.start_episode(out[0].message, 0)
+    modes = set()
+    while not plant.done:
+        robot = _by(out)["robot/state"]
+        decision, command = planner.decide((_direct(plant.state, robot.message.step), 1), (robot.message, robot.sequence))
+        modes.add(decision.message.mode)
+        out = plant.step(command.message, command.sequence)
+    assert plant.outcome == EpisodeOutcome.EPISODE_OUTCOME_SUCCESS and expected.success
+    assert plant.state.step == expected.steps
+    assert {PlannerMode.PLANNER_MODE_GEOMETRY, PlannerMode.PLANNER_MODE_RL} <= modes
+
+
+def test_twin_fed_true_poses_agrees_with_the_plant():
+    """The twin never reads the plant's state, only its messages; on true poses it sees what the plant does."""
+    plant = PlantCore(PlantConfig(task="pick_place", camera=False))
+    twin = TwinCore(TwinConfig(task="pick_place", source="truth", distance_noise=0.0))
+    planner = PlannerCore(PlannerConfig(task="pick_place", mode="geometry"))
+    out = plant.start_episode(0, SEED)
+    twin.start_episode(out[0].message, 0)
+    planner.start_episode(out[0].message, 0)
+    stages = set()
+    for _ in range(400):
+        by = _by(out)
+        robot = (by["robot/state"].message, by["robot/state"].sequence)
+        state = twin.update(robot, (by["plant/truth"].message, by["plant/truth"].sequence))[0].message
+        s = plant.state
+        assert state.stage == s.stage
+        assert abs(state.d_gt - s.d_gt) < 1e-5
+        assert np.abs(from_matrix(state.tcp_pose) - s.tcp_pose).max() < 1e-5
+        assert abs(state.d_ro - s.d_ro) < 2e-3  # fingers are set from the width alone
+        assert [i.topic.split("/", 2)[2] for i in state.header.inputs] == ["robot/state", "plant/truth"]
+        stages.add(state.stage)
+        _, command = planner.decide((state, 1), robot)
+        out = plant.step(command.message, command.sequence)
+        if plant.done:
+            break
+    assert stages == {1, 2, 3}  # the grab was seen by the twin, from the gripper's width
+
+
+def test_plant_is_deterministic_and_names_the_command_it_executed():
+    from capture.messages import RobotCommand
+
+    def run():
+        plant = PlantCore(PlantConfig(task="drawer_open", camera=False))
+        out, logs = plant.start_episode(0, 5), []
+        q = plant.state.qpos + 0.01
+        for k in range(5):
+            command = RobotCommand(for_step=k, joint_targets=q.tolist(), gripper_open=True)
+            out = plant.step(command if k != 2 else None, 10 + k)
+            logs.append(_by(out)["robot/state"].message.SerializeToString())
+        return logs, out
+
+    a, out = run()
+    b, _ = run()
+    assert a == b
+    state = _by(out)["robot/state"].message
+    assert state.executed_command and state.header.inputs[0].sequence == 14
+
+
+def test_plant_refuses_a_command_for_another_step():
+    from capture.messages import RobotCommand
+
+    plant = PlantCore(PlantConfig(task="button_press", camera=False))
+    plant.start_episode(0, 1)
+    out = plant.step(RobotCommand(for_step=3, joint_targets=[0.0] * 6), 1)
+    assert not _by(out)["robot/state"].message.executed_command
+    out = plant.step(RobotCommand(for_step=1, joint_targets=[float("nan")] * 6), 2)
+    assert not _by(out)["robot/state"].message.executed_command
+
+
+def test_planner_holds_on_a_halt_and_until_the_target_is_seen():
+    plant = PlantCore(PlantConfig(task="pick_place", camera=False))
+    planner = PlannerCore(PlannerConfig(task="pick_place", mode="geometry"))
+    out = plant.start_episode(0, 3)
+    planner.start_episode(out[0].message, 0)
+    robot = _by(out)["robot/state"]
+    state = _direct(plant.state, 0)
+    state.halt, state.halt_reason = True, "1 unknown object(s) in the workspace"
+    decision, command = planner.decide((state, 1), (robot.message, robot.sequence))
+    assert decision.message.mode == PlannerMode.PLANNER_MODE_HALT and command.message.hold
+    assert decision.message.halt_reason.startswith("1 unknown")
+    assert np.allclose(command.message.joint_targets, robot.message.joint_positions)
+    state = _direct(plant.state, 0)
+    state.target_seen = False
+    decision, command = planner.decide((state, 2), (robot.message, robot.sequence))
+    assert decision.message.mode == PlannerMode.PLANNER_MODE_HALT and "see the target" in decision.message.halt_reason
+
+
+@pytest.mark.render
+def test_perception_core_on_plant_frames(render_available):
+    if not render_available:
+        pytest.skip("no Vulkan device")
+    plant = PlantCore(PlantConfig(task="pick_place"))
+    core = PerceptionCore()
+    by = _by(plant.start_episode(0, 5))
+    frame = [(by[s].message, by[s].sequence) for s in ("camera/color", "camera/depth", "camera/calibration", "tf")]
+    out = _by(core.process(0, *frame))
+    det = out["perception/detections"].message
+    truth = {d.label: from_matrix(d.pose) for d in by["plant/truth"].message.detections}
+    found = {d.label: from_matrix(d.pose) for d in det.detections}
+    for label, pose in truth.items():
+        assert np.linalg.norm(found[label][:3, 3] - pose[:3, 3]) < 0.005
+    assert not det.halt and "safety" not in out
+    assert [i.topic.split("/", 2)[2] for i in det.header.inputs] == ["camera/color", "camera/depth",
+                                                                      "camera/calibration", "tf"]
+    # A frame whose data does not match its size gives a reason, not an exception.
+    bad = RawImage()
+    bad.CopyFrom(frame[1][0])
+    bad.data = bad.data[:-4]
+    det = _by(core.process(0, frame[0], (bad, 9), frame[2], frame[3]))["perception/detections"].message
+    assert not det.detections and "needs" in det.reason
+    assert image_array(frame[0][0]).shape == (480, 640, 3)

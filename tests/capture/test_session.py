@@ -1,0 +1,138 @@
+"""Live sessions with every node its own process on a real Zenoh bus, recorded to real MCAP files, read
+back by mcap's reader, by ``rerun mcap convert`` and, live, by a plain Zenoh subscriber."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from mcap.reader import make_reader
+
+from capture.bus import free_port
+from capture.messages import PlannerDecision, RobotCommand, TwinState
+from capture.session import SessionConfig, run_session
+
+pytestmark = pytest.mark.slow
+
+
+def _messages(path):
+    with open(path, "rb") as f:
+        return [(c.topic, m, s) for s, c, m in make_reader(f).iter_messages()]
+
+
+def _rerun_print(log, tmp_path):
+    """``rerun mcap convert`` the log and ``rerun rrd print`` the recording (rerun-sdk's own CLI)."""
+    rerun = str(Path(sys.executable).parent / "rerun")
+    rrd = tmp_path / "session.rrd"
+    subprocess.run([rerun, "mcap", "convert", str(log), "-o", str(rrd)], check=True, capture_output=True, timeout=120)
+    subprocess.run([rerun, "rrd", "verify", str(rrd)], check=True, capture_output=True, timeout=120)
+    return subprocess.run([rerun, "rrd", "print", str(rrd)], check=True, capture_output=True, text=True,
+                          timeout=120).stdout
+
+
+def test_ground_truth_session_is_recorded_whole_with_provenance(tmp_path):
+    log = tmp_path / "gt.mcap"
+    summary = run_session(SessionConfig(task="button_press", episodes=2, record=str(log), ground_truth=True),
+                          progress=lambda _: None)
+    assert summary["failure"] is None and not summary["interrupted"]
+    assert [e["outcome"] for e in summary["episodes"]] == ["success", "success"]
+    assert all(code == 0 for code in summary["nodes"].values()), summary["nodes"]
+    rec = summary["recorder"]
+    assert rec["lost"] == 0 and rec["malformed"] == 0
+    assert set(rec["nodes_reported"]) >= {"plant", "twin", "planner"}
+    messages = _messages(log)
+    assert len([t for t, _, _ in messages if not t.endswith("stats/recorder")]) == rec["messages"]
+    by_topic = {}
+    for topic, m, s in messages:
+        by_topic.setdefault(topic.split("/", 2)[2], []).append((m, s))
+    # One decision and one command per robot state of the episodes (the last state of each ends it).
+    steps = sum(e["steps"] for e in summary["episodes"])
+    assert len(by_topic["robot/command"]) == len(by_topic["planner/decision"]) == steps
+    assert len(by_topic["robot/state"]) == steps + 2
+    twin_seqs = {m.sequence for m, _ in by_topic["twin/state"]}
+    for m, schema in by_topic["robot/command"]:
+        assert schema.name == "twincell.v1.RobotCommand"
+        cmd = RobotCommand.FromString(m.data)
+        assert cmd.header.sequence == m.sequence
+        refs = {i.topic.split("/", 2)[2]: i.sequence for i in cmd.header.inputs}
+        assert refs["twin/state"] in twin_seqs and "robot/state" in refs and "planner/decision" in refs
+    decision = PlannerDecision.FromString(by_topic["planner/decision"][5][0].data)
+    assert decision.d_t == pytest.approx(0.29) and decision.stage >= 1
+    # Sequences on every topic run 1..N without a gap.
+    for suffix, rows in by_topic.items():
+        seqs = [m.sequence for m, _ in rows]
+        assert seqs == list(range(1, len(seqs) + 1)), suffix
+    with open(log, "rb") as f:
+        reader = make_reader(f)
+        meta = {r.name: r.metadata for r in reader.iter_metadata()}
+        attachments = {a.name for a in reader.iter_attachments()}
+    assert json.loads(meta["session"]["config"])["task"] == "button_press"
+    assert len(meta["policy"]["sha256"]) == 64 and meta["source"]["revision"]
+    assert "twincell.counts" in meta and any(name.endswith(".urdf") for name in attachments)
+    printed = _rerun_print(log, tmp_path)
+    assert "Transform3D:translation" in printed and "/twincell/cell0/tf" in printed
+
+
+def test_perception_session_live_subscriber_and_bad_payloads(tmp_path):
+    """Perception in the loop; a plain Zenoh subscriber decodes the camera with the Foxglove schema while
+    the session runs; garbage published onto the command topic is counted and the session goes on."""
+    port = free_port()
+    log = tmp_path / "live.mcap"
+    config = SessionConfig(task="button_press", episodes=1, record=str(log), port=port, cell="t1", max_steps=40)
+    result = {}
+    thread = threading.Thread(target=lambda: result.update(run_session(config, progress=lambda _: None)))
+    thread.start()
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    images = []
+    time.sleep(1.0)
+    session = zenoh.open(conf)
+    try:
+        sub = session.declare_subscriber("twincell/t1/camera/color",
+                                         lambda s: images.append(RawImage.FromString(s.payload.to_bytes())))
+        deadline = time.monotonic() + 240
+        while not images and time.monotonic() < deadline and thread.is_alive():
+            time.sleep(0.1)
+        for _ in range(3):
+            session.put("twincell/t1/robot/command", b"\xff\x00 not a command")
+        thread.join(timeout=300)
+        sub.undeclare()
+    finally:
+        session.close()
+    assert not thread.is_alive()
+    assert images and images[0].width == 640 and images[0].encoding == "rgb8" and len(images[0].data) == 640 * 480 * 3
+    assert result["failure"] is None and result["episodes"][0]["outcome"] in ("success", "overtime")
+    counts = result["recorder"]["topics"]["twincell/t1/robot/command"]
+    assert counts["malformed"] == 3
+    messages = _messages(log)
+    twins = [TwinState.FromString(m.data) for topic, m, _ in messages if topic.endswith("twin/state")]
+    assert any(i.topic.endswith("perception/detections") for t in twins for i in t.header.inputs)
+    assert all(t.target_seen for t in twins[1:])
+    printed = _rerun_print(log, tmp_path)
+    assert "/twincell/t1/camera/color" in printed and "Image:" in printed and "Transform3D:translation" in printed
+
+
+def test_a_dead_node_is_reported_and_the_log_kept(tmp_path):
+    log = tmp_path / "dead.mcap"
+    pids = {}
+
+    def kill_twin(started):
+        pids.update(started)
+        threading.Timer(3.0, lambda: os.kill(started["twin"], signal.SIGKILL)).start()
+
+    summary = run_session(SessionConfig(task="pick_place", episodes=1, record=str(log), ground_truth=True),
+                          progress=lambda _: None, on_running=kill_twin)
+    assert summary["failure"] and "twin" in summary["failure"]
+    assert summary["episodes"] == [] or summary["episodes"][-1]["outcome"] == "aborted"
+    assert summary["recorder"] is not None and summary["recorder"]["messages"] > 0
+    topics = {t for t, _, _ in _messages(log)}
+    assert "twincell/cell0/robot/state" in topics and "twincell/cell0/stats/plant" in topics
