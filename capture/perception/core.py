@@ -1,13 +1,20 @@
 """Perception as a pure function: one RGB-D frame in, labelled 6D poses out (no bus, no clock).
 
-Pipeline: back-project the depth to world points; keep what stands above the known table plane z=0 in
-the workspace (minus optional excluded boxes, e.g. the robot's own links); split it into colour-class
-masks (OpenCV HSV thresholds) cut at depth edges; fit every known model whose colours match to each
-mask (global yaw search, then ICP to the model's surfaces and the mask's outline; the thin obstacle from
-its top face); label by the mean of the top-10 view scores, the highest wins; a mask that no model scores
-``min_score`` for is an unknown object. Where the obstacle passes in front of an object, the object's
-pieces on either side of it are joined into one mask, and the hidden part of the model counts neither
-for nor against it.
+Stages (docs/perception.md has the method and the measured figures):
+1. masks (``_masks``): world heights of the depth image; what stands above the table plane z=0 in the
+   workspace, minus the excluded boxes (the robot's links, each tested on the image rectangle it
+   projects to), on the smallest crop that holds it; colour classes (OpenCV HSV thresholds) and depth
+   edges there; one mask per connected colour region.
+2. cloud (``_cloud``): each mask's points as an Open3D point cloud, thinned on a voxel grid.
+3. registration (``fit.fit_model``): a deterministic global search over a yaw grid (batched robust
+   Gauss-Newton on the model's distance field, hypotheses scored against the view), Open3D point-to-plane
+   ICP to the model's surface cloud from the best one, then for targets a projective refinement (each
+   point along its own camera ray, plus the mask's outline rays); the thin obstacle from its top face
+   and outline (``fit.fit_plate``).
+4. labels (``fit.label_score``): the mean of the top-10 view scores per model, the highest wins; a mask
+   that no model scores ``min_score`` for is an unknown object.
+Where the obstacle passes in front of an object, the object's pieces on either side of it are joined
+into one mask, and the hidden part of the model counts neither for nor against it.
 """
 
 from __future__ import annotations
@@ -39,9 +46,11 @@ class PerceptionConfig:
     unknown; ``voxel``: grid (m) on which a mask's cloud is thinned (0: not thinned); ``max_points``: at
     most this many points per mask are used by the fit; ``n_yaw``: yaw hypotheses of the global
     search per symmetry period; ``top_k``: view scores averaged for the label; ``min_score``: a mask whose
-    best label score is lower is an unknown object; ``give_up``: a model whose best hypothesis after
-    the global search scores less than ``give_up * min_score`` is not refined further; ``sigma0``/``sigma2``: the depth noise the tolerances
-    assume; ``silhouette``/``max_outline``: refine targets on their outline rays (how many per side)."""
+    best label score is lower is an unknown object; ``fixture_min_score``: the same for a fixture (a
+    drawer pulled out of its base is part of the base's mask but not of its model); ``give_up``: a model
+    whose best hypothesis after the global search scores less than ``give_up * min_score`` is not
+    refined further; ``sigma0``/``sigma2``: the depth noise the tolerances assume;
+    ``silhouette``/``max_outline``: refine targets on their outline rays (how many per side)."""
 
     width: int = 640
     height: int = 480
@@ -56,6 +65,7 @@ class PerceptionConfig:
     n_yaw: int = 12
     top_k: int = 10
     min_score: float = 0.7
+    fixture_min_score: float = 0.55
     give_up: float = 0.5
     sigma0: float = 0.001
     sigma2: float = 0.002
@@ -73,8 +83,9 @@ class PerceptionConfig:
         x0, x1, y0, y1, z1 = self.workspace
         if not (x0 < x1 and y0 < y1 and z1 > self.table_clearance):
             raise ConfigError(f"workspace must be (xmin < xmax, ymin < ymax, zmax > clearance), got {self.workspace}")
-        if not 0.0 < self.min_score < 1.0:
-            raise ConfigError(f"min_score must lie in (0, 1), got {self.min_score}")
+        if not (0.0 < self.min_score < 1.0 and 0.0 < self.fixture_min_score < 1.0):
+            raise ConfigError(f"min_score and fixture_min_score must lie in (0, 1), got {self.min_score} and "
+                              f"{self.fixture_min_score}")
         if not 0.0 <= self.give_up <= 1.0:
             raise ConfigError(f"give_up must lie in [0, 1], got {self.give_up}")
         if self.top_k < 1 or self.n_yaw < 1 or self.min_pixels < 1 or self.max_points < 20 or self.max_outline < 5:
@@ -411,7 +422,8 @@ def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> Pe
                                                           config.top_k) * agreement
             _prefer_compact_plate(scores, plates)
             best = max(scores, key=scores.get) if scores else None
-            if best is not None and scores[best] >= config.min_score:
+            if best is not None and scores[best] >= (config.fixture_min_score if MODELS[best].kind == "fixture"
+                                                     else config.min_score):
                 found.append((best, fits[best], scores[best], npix, scores, (sel, tol)))
                 if MODELS[best].kind == "obstacle":
                     occluder[pv, pu] = 1

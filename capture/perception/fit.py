@@ -555,7 +555,10 @@ def fit_model(model: ObjectModel, points: np.ndarray, point_tol: np.ndarray, vie
     best = int(np.argmax(score))
     if score[best] < give_up:
         return theta[best], score, None
-    if model.symmetry == 0 or _rigid(model) is None:  # a round cap: ICP's free spin; no rigid body
+    if model.symmetry == 0 or _rigid(model) is None or model.kind == "fixture":
+        # a round cap (ICP's free spin), no rigid body, or a fixture: a large part of a fixture's mask can
+        # be what the model lacks (the drawer pulled out of its base), and there the constrained fit to
+        # the model's own distance field scores the view better than ICP's (measured: docs/perception.md)
         final = refine(model, points, theta[best:best + 1], 4, delta=0.002, cutoff=0.008)
     else:
         final = icp_refine(model, point_cloud(points[:300]) if cloud is None else cloud, theta[best])[None]

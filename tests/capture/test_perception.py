@@ -118,6 +118,10 @@ def test_config_is_validated():
     with pytest.raises(ConfigError):
         PerceptionConfig(min_score=1.5)
     with pytest.raises(ConfigError):
+        PerceptionConfig(fixture_min_score=0.0)
+    with pytest.raises(ConfigError):
+        PerceptionConfig(voxel=-0.001)
+    with pytest.raises(ConfigError):
         PerceptionConfig(workspace=(1, 0, 0, 1, 1))
     with pytest.raises(ConfigError):
         EvalConfig(frames=0)
@@ -273,6 +277,7 @@ def test_every_task_meets_the_targets_on_noisy_moving_frames(task, obstacle, mot
               "button_press": "button", "cube_push": "push_cube"}[task]
     assert report["objects"].get(target, {}).get("scored", 0) >= 1 or task == "pick_place"
     _assert_targets(report)
+    assert report["spurious_unknown"] == 0  # no unknown-object halt on a cell that holds none
     if task == "pick_place":  # both the cube and the bicylinder are in the cell and told apart
         assert {"cube", "bicylinder"} <= set(report["objects"])
         assert all(report["objects"][k]["label_accuracy"] == 1.0 for k in ("cube", "bicylinder"))
