@@ -1,7 +1,8 @@
 """Benchmark perception: frames per second of ``perceive`` on 640x480 noisy frames of every task with the
 obstacle in view (rendering is done first and not timed), and where the time goes, stage by stage.
 
-Usage: ``python bench/bench_perception.py [--json] [--frames N] [--repeat R] [--motion 1d|2d|3d]`` with the
+Usage: ``python bench/bench_perception.py [--json] [--frames N] [--repeat R] [--motion 1d|2d|3d]
+[--refine icp|gauss-newton]`` with the
 project root importable (installed editable, or ``PYTHONPATH=.``). Needs a Vulkan device (lavapipe is
 enough) to render the frames. The target is 12 fps for the whole perception of one frame (goal 30); the
 live path's latency goal (issue 5) wants it well under 20 ms.
@@ -115,11 +116,13 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=2, help="passes over the frames (default 2)")
     ap.add_argument("--motion", choices=("1d", "2d", "3d"), default="1d")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--refine", choices=("icp", "gauss-newton"), default="icp",
+                    help="targets' refinement after the global search (default: Open3D ICP)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.frames < 1 or args.repeat < 1:
         ap.error("--frames and --repeat must be at least 1")
-    config = PerceptionConfig()
+    config = PerceptionConfig(refine=args.refine)
     rows = {task: measure(_frames(task, args.frames, args.motion, args.seed), config, args.repeat) for task in TASKS}
     all_fps = float(len(TASKS) / sum(1.0 / r["fps"] for r in rows.values()))
     all_cpu_fps = float(len(TASKS) / sum(1.0 / r["cpu_fps"] for r in rows.values()))

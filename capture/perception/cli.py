@@ -1,6 +1,7 @@
 """The ``twincell perceive`` verb: measure perception against the twin's ground truth.
 
     twincell perceive --task pick_place --obstacle plate --motion 1d --frames 60 --seed 0 --json
+    twincell perceive --task all --motion 3d --frames 60 --seed 1000 --refine gauss-newton --json
 """
 
 from __future__ import annotations
@@ -42,12 +43,15 @@ def add_perceive_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--foreign", choices=("sphere", "box", "red-sphere", "red-box"), default=None,
                    help="add an object no model knows, to measure unknown-object recall")
     p.add_argument("--no-noise", action="store_true", help="perceive the renderer's exact depth")
+    p.add_argument("--refine", choices=("icp", "gauss-newton"), default="icp",
+                   help="targets' refinement after the global search: Open3D ICP (default) or the constrained Gauss-Newton")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_perceive)
     return p
 
 
 def cmd_perceive(args: argparse.Namespace) -> int:
+    from capture.perception.core import PerceptionConfig
     from capture.perception.evaluate import EvalConfig, evaluate
 
     tasks = list(TASK_NAMES) if args.task == "all" else [args.task]
@@ -56,7 +60,7 @@ def cmd_perceive(args: argparse.Namespace) -> int:
         cfg = EvalConfig(task=task, obstacle=None if args.no_obstacle else args.obstacle, motion=args.motion,
                          frames=args.frames, seed=args.seed, frames_per_seed=args.frames_per_seed,
                          noise=not args.no_noise, foreign=args.foreign)
-        reports[task] = evaluate(cfg)
+        reports[task] = evaluate(cfg, PerceptionConfig(width=cfg.width, height=cfg.height, refine=args.refine))
         if not args.json:
             _print_report(reports[task])
     if args.json:

@@ -33,6 +33,7 @@ from twincell.errors import ConfigError
 __all__ = ["PerceptionConfig", "Detection", "UnknownObject", "PerceptionResult", "perceive", "COLOR_CLASSES",
            "color_classes"]
 
+REFINE_METHODS = ("icp", "gauss-newton")
 COLOR_CLASSES = ("other", "red", "yellow", "blue", "brown", "dark", "white")
 CLASS_ID = {name: i for i, name in enumerate(COLOR_CLASSES)}
 
@@ -50,7 +51,9 @@ class PerceptionConfig:
     drawer pulled out of its base is part of the base's mask but not of its model); ``give_up``: a model
     whose best hypothesis after the global search scores less than ``give_up * min_score`` is not
     refined further; ``sigma0``/``sigma2``: the depth noise the tolerances assume;
-    ``silhouette``/``max_outline``: refine targets on their outline rays (how many per side)."""
+    ``silhouette``/``max_outline``: refine targets on their outline rays (how many per side);
+    ``refine``: the targets' refinement after the global search, "icp" (Open3D's point-to-plane ICP) or
+    "gauss-newton" (the constrained fit to the model's distance field), before the projective step."""
 
     width: int = 640
     height: int = 480
@@ -71,6 +74,7 @@ class PerceptionConfig:
     sigma2: float = 0.002
     silhouette: bool = True
     max_outline: int = 80
+    refine: str = "icp"
 
     def __post_init__(self) -> None:
         if self.width < 16 or self.height < 16:
@@ -86,6 +90,8 @@ class PerceptionConfig:
         if not (0.0 < self.min_score < 1.0 and 0.0 < self.fixture_min_score < 1.0):
             raise ConfigError(f"min_score and fixture_min_score must lie in (0, 1), got {self.min_score} and "
                               f"{self.fixture_min_score}")
+        if self.refine not in REFINE_METHODS:
+            raise ConfigError(f"refine must be one of {', '.join(REFINE_METHODS)}, got {self.refine!r}")
         if not 0.0 <= self.give_up <= 1.0:
             raise ConfigError(f"give_up must lie in [0, 1], got {self.give_up}")
         if self.top_k < 1 or self.n_yaw < 1 or self.min_pixels < 1 or self.max_points < 20 or self.max_outline < 5:
@@ -413,7 +419,7 @@ def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> Pe
                     fits[model.label], scores[model.label] = theta, s
                 else:
                     theta, hyp, agreement = fit_model(model, sel, tol, views, config.n_yaw, config.top_k, outline, cloud,
-                                                      give_up=config.give_up * config.min_score)
+                                                      give_up=config.give_up * config.min_score, method=config.refine)
                     fits[model.label] = theta
                     if agreement is None:  # not this object: the search's own scores say how far off
                         scores[model.label] = float(np.sort(hyp)[::-1][:config.top_k].mean())

@@ -534,13 +534,14 @@ def initial_hypotheses(model: ObjectModel, points: np.ndarray, eye: np.ndarray, 
 
 def fit_model(model: ObjectModel, points: np.ndarray, point_tol: np.ndarray, views: Views,
               n_yaw: int = 12, top: int = 10, outline=None, cloud=None,
-              give_up: float = 0.0) -> tuple[np.ndarray, np.ndarray, float | None]:
+              give_up: float = 0.0, method: str = "icp") -> tuple[np.ndarray, np.ndarray, float | None]:
     """Global yaw search (batched Gauss-Newton from a grid of hypotheses, scored against the view), then
     Open3D ICP of ``cloud`` (the mask's cloud; the points', if None) to the model from the best one, and for
     targets a last refinement along the points' own rays and on the outline's rays. Returns (parameters, scores of the search's refined
     hypotheses, outline agreement in [0, 1]: 1 without an outline). When no refined hypothesis scores
     ``give_up`` (this is not the object: the refinement cannot make it one), the search's best is returned
-    with agreement None."""
+    with agreement None. ``method``: "icp" (Open3D) or "gauss-newton" (the constrained fit to the model's
+    distance field, which fixtures and round caps always use) for the refinement after the search."""
     if model.kind == "fixture":  # context objects: a coarser fit is enough
         points, point_tol = points[:300], point_tol[:300]
     theta = initial_hypotheses(model, points, views.eye, n_yaw)
@@ -555,7 +556,7 @@ def fit_model(model: ObjectModel, points: np.ndarray, point_tol: np.ndarray, vie
     best = int(np.argmax(score))
     if score[best] < give_up:
         return theta[best], score, None
-    if model.symmetry == 0 or _rigid(model) is None or model.kind == "fixture":
+    if model.symmetry == 0 or _rigid(model) is None or model.kind == "fixture" or method != "icp":
         # a round cap (ICP's free spin), no rigid body, or a fixture: a large part of a fixture's mask can
         # be what the model lacks (the drawer pulled out of its base), and there the constrained fit to
         # the model's own distance field scores the view better than ICP's (measured: docs/perception.md)
