@@ -1,12 +1,13 @@
-"""Latency from a camera frame to the planner's command, measured from a session log's stamps.
+"""A live session's figures from its log: messages lost (the recorder's counts against the publishers'),
+recording throughput, and the latency from a camera frame to the planner's command.
 
-For each camera frame, the first robot command whose provenance reaches it (command → twin state →
-detections → frame) gives the latency: the command's log time minus the frame's, both stamped by the
-recorder's clock as they arrived. The stages in between show where the time goes. Records a fresh
-session unless given a log::
+Latency: for each camera frame, the first robot command whose provenance reaches it (command → twin
+state → detections → frame); the command's log time minus the frame's, both stamped by the recorder's
+clock as they arrived, and the stages in between. Records a fresh realtime session (20 Hz, 12 Hz
+640×480 RGB-D, images recorded) of at least ``--seconds`` unless given a log::
 
-    python bench/bench_latency.py                          # records 1 pick_place episode, then measures
-    python bench/bench_latency.py --log session.mcap --json
+    python bench/bench_session.py                          # a session of >= 120 s of wall clock, then its figures
+    python bench/bench_session.py --log session.mcap --json
 """
 
 from __future__ import annotations
@@ -66,24 +67,50 @@ def frame_latencies(log: str | Path) -> dict:
     return out
 
 
+def accounting(log: str | Path) -> dict:
+    """The recorder's counts in the log, summed, and per topic where anything was lost or malformed."""
+    counts = LogReader(log).counts()
+    total = {"published": 0, "received": 0, "lost": 0, "malformed": 0}
+    for c in counts.values():
+        for k in total:
+            total[k] += int(c.get(k) or 0)
+    bad = {t: c for t, c in counts.items() if int(c.get("lost") or 0) or int(c.get("malformed") or 0)}
+    return {**total, "topics_with_loss": bad}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--log", help="a session log (default: record one pick_place episode now)")
+    parser.add_argument("--log", help="a session log (default: record a session now)")
     parser.add_argument("--task", default="pick_place")
+    parser.add_argument("--seconds", type=float, default=120.0, help="wall clock the recorded session lasts at least")
     parser.add_argument("--clock", default="realtime", choices=("realtime", "lockstep"))
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-    log = args.log
+    log, session = args.log, {}
     if log is None:
+        import time
+
         from capture.session import SessionConfig, run_session
 
-        log = str(Path(tempfile.mkdtemp()) / "latency.mcap")
-        run_session(SessionConfig(task=args.task, episodes=1, record=log, clock=args.clock),
-                    progress=(lambda _: None) if args.json else print)
-    result = {"log": log, **frame_latencies(log)}
+        log = str(Path(tempfile.mkdtemp()) / "session.mcap")
+        episodes = max(1, int(args.seconds // 60) + 1)  # a pick_place episode lasts 15-75 s of cell time
+        t0 = time.time()
+        summary = run_session(SessionConfig(task=args.task, episodes=episodes, record=log, clock=args.clock),
+                              progress=(lambda _: None) if args.json else print)
+        rec = summary["recorder"] or {}
+        session = {"wall_s": round(time.time() - t0, 1), "episodes": summary["episodes"],
+                   "recorded_mb": round(rec.get("bytes", 0) / 1e6, 1), "record_mb_per_s": rec.get("mb_per_s"),
+                   "recorder_duration_s": rec.get("duration_s")}
+    result = {"log": log, **session, "accounting": accounting(log), **frame_latencies(log)}
     if args.json:
         print(json.dumps(result))
     else:
+        a = result["accounting"]
+        if session:
+            print(f"session: {session['wall_s']} s of wall clock, {session['recorded_mb']} MB recorded "
+                  f"({session['record_mb_per_s']} MB/s)")
+        print(f"messages: {a['published']} published, {a['received']} received, {a['lost']} lost, "
+              f"{a['malformed']} malformed" + (f"; loss on {sorted(a['topics_with_loss'])}" if a["topics_with_loss"] else ""))
         print(f"{result['frames']} frames, {log}")
         for key in ("frame_to_command_ms", "perception_ms", "twin_ms", "planner_ms"):
             r = result[key]

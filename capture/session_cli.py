@@ -44,7 +44,7 @@ def add_session_parsers(sub) -> None:
     p.set_defaults(func=cmd_session)
 
     p = sub.add_parser("demo", help="the main job: a recorded Pick and Place session with the moving obstacle")
-    p.add_argument("--episodes", type=_positive, default=3)
+    p.add_argument("--episodes", type=_positive, default=2)
     p.add_argument("--record", default=None, help="log path (default twincell-demo-<time>.mcap here)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_demo)

@@ -40,10 +40,13 @@ class SessionSettings:
     max_steps: int = 1500
     command_timeout: float = 30.0      # s the plant waits for a command in lockstep before it gives up
     perception_timeout: float = 30.0   # s the twin waits for a frame's detections in lockstep
+    perception_lag: int = 1            # lockstep: the twin rests on the frame this many frames before the newest
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
             raise ConfigError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
+        if self.perception_lag < 0:
+            raise ConfigError(f"perception_lag must be 0 or more frames, got {self.perception_lag}")
         if len(self.seeds) != self.episodes:
             raise ConfigError(f"{self.episodes} episodes need {self.episodes} seeds, got {len(self.seeds)}")
 

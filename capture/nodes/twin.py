@@ -1,8 +1,12 @@
-"""The twin node: on each robot state, the twin state from that state and the newest detections. On a
-step where the camera took a frame it waits for that frame's detections first (perception in the loop).
+"""The twin node: on each robot state, the twin state from that state and the detections it rests on.
 
-Inputs are matched by episode and sequence numbers, not by arrival order: a robot state of an episode
-whose start event has not arrived yet waits for it.
+Which detections a robot state rests on is fixed, so that a lockstep session is the same whatever the
+machine's load: those of the camera frame ``perception_lag`` frames before the newest one taken (with
+lag 1 the plant renders the next frame while perception works on the last, and the pipeline uses both
+cores; lag 0 waits for the frame of the same step). In realtime (lag 0) a state goes on without its
+frame's detections after 0.2 s, with the newest it has. Inputs are matched by episode and sequence
+numbers, not by arrival order: a robot state of an episode whose start event has not arrived yet waits
+for it.
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ def main(ctx: NodeContext) -> None:
     by_camera: dict[int, tuple] = {}
     by_robot_seq: dict[int, tuple] = {}
     last_episode, late = None, 0
+    first_frame = newest_frame = 0
+    lag = s.perception_lag if s.clock == "lockstep" else 0
     finished: set[int] = set()
     wait = s.perception_timeout if s.clock == "lockstep" else 0.2
     while not ctx.stop.is_set():
@@ -56,25 +62,28 @@ def main(ctx: NodeContext) -> None:
                 if episode not in starts:
                     break
                 core.start_episode(starts.pop(episode), episode)
-                latest = None
+                latest, first_frame, newest_frame = None, 0, 0
+            if robot.camera_sequence:
+                newest_frame = robot.camera_sequence
+                first_frame = first_frame or newest_frame
             if s.source == "truth":
-                det = by_robot_seq.pop(r_seq, None)
-            elif robot.camera_sequence:
-                det = by_camera.pop(robot.camera_sequence, None)
+                wanted, det = r_seq, by_robot_seq.get(r_seq)
             else:
-                det = latest
-            if det is None and (s.source == "truth" or robot.camera_sequence) and time.monotonic() - since < wait:
-                break
-            if det is None:
-                if s.source == "truth" or robot.camera_sequence:
-                    late += 1
-                    if late == 1 or late % 100 == 0:
-                        log(ctx.name, f"{late} robot state(s) went on without their frame's detections")
-                det = latest
-            latest = det
+                wanted = newest_frame - lag if newest_frame and newest_frame - lag >= first_frame else 0
+                det = by_camera.get(wanted) if wanted else None
+            if det is None and wanted and time.monotonic() - since < wait:
+                break  # not here yet: wait for it (in order)
+            if det is None and wanted:
+                late += 1
+                if late == 1 or late % 100 == 0:
+                    log(ctx.name, f"{late} robot state(s) went on without the detections they rest on")
             pending.pop(0)
-            ctx.publish(core.update((robot, r_seq), det))
+            ctx.publish(core.update((robot, r_seq), det if det is not None else latest))
+            latest = det if det is not None else latest
             if robot.final:
                 finished.add(episode)
+            by_robot_seq.pop(r_seq, None)
+            for cam in [c for c in by_camera if c < wanted]:
+                del by_camera[cam]
         if last_episode is not None and last_episode in finished:
             return

@@ -116,7 +116,7 @@ def test_perception_session_live_subscriber_and_bad_payloads(tmp_path):
     messages = _messages(log)
     twins = [TwinState.FromString(m.data) for topic, m, _ in messages if topic.endswith("twin/state")]
     assert any(i.topic.endswith("perception/detections") for t in twins for i in t.header.inputs)
-    assert all(t.target_seen for t in twins[1:])
+    assert all(t.target_seen for t in twins[2:])  # from step 2 on: the twin rests on the frame before the newest
     printed = _rerun_print(log, tmp_path)
     assert "/twincell/t1/camera/color" in printed and "Image:" in printed and "Transform3D:translation" in printed
 
