@@ -317,7 +317,12 @@ def test_target_half_hidden_by_the_obstacle_is_still_found():
     seg, labels = source.last_raw.segmentation, source.last_raw.labels
     cube_id = cell.task.target_entity.per_scene_id
     seen = int((seg == cube_id).sum())
+    depth = frame.depth.copy()
     result = perceive(frame, PerceptionConfig(), exclude_boxes=robot_boxes(cell))
+    again = perceive(frame, PerceptionConfig(), exclude_boxes=robot_boxes(cell))
+    assert np.array_equal(frame.depth, depth)  # the frame is not modified
+    assert [(d.label, d.pose.tobytes(), d.score) for d in result.detections] == \
+        [(d.label, d.pose.tobytes(), d.score) for d in again.detections]  # a pure function: the same bytes
     det = result.by_label(cell.task.target_label)
     assert 30 < seen, "the cube must be partly visible for this test"
     assert det is not None, result
