@@ -30,8 +30,8 @@ PAPER_TABLE4 = {  # (task, motion) -> success out of 30, from the paper's Table 
 
 def run(tasks, motions, episodes, seed, ground_truth, out_dir: Path, progress) -> list[dict]:
     rows = []
-    for motion in motions:
-        for task in tasks:
+    for task in tasks:
+        for motion in motions:
             t0 = time.time()
             summary = run_session(SessionConfig(task=task, motion=motion, episodes=episodes, seed=seed,
                                                 record=str(out_dir / f"{task}_{motion}.mcap"), record_images=False,
@@ -46,6 +46,8 @@ def run(tasks, motions, episodes, seed, ground_truth, out_dir: Path, progress) -
                    "wall_s": round(time.time() - t0, 1), "lost": (summary["recorder"] or {}).get("lost"),
                    "failure": summary["failure"], "log": summary["log"]}
             rows.append(row)
+            with open(out_dir / "table4.jsonl", "a") as f:  # partial results survive an interrupted run
+                f.write(json.dumps(row) + "\n")
             progress(row)
     return rows
 

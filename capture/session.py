@@ -114,20 +114,34 @@ def session_metadata(config: SessionConfig, settings: SessionSettings) -> dict[s
     }
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: ask Linux for SIGTERM when the parent goes (PR_SET_PDEATHSIG)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)
+    except OSError:
+        pass
+
+
 class _Node:
     def __init__(self, name: str, argv: list[str], logdir: Path) -> None:
         self.name = name
         self.log_path = logdir / f"{name}.log"
         self._log = open(self.log_path, "w")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # Its own process group (a terminal's Ctrl-C reaches the session, which stops the nodes in
+        # order), and SIGTERM when the session dies, so that no node outlives it.
         self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE if name == "recorder" else self._log,
-                                     stderr=self._log, env=env, text=True, start_new_session=True)
+                                     stderr=self._log, env=env, text=True, start_new_session=True,
+                                     preexec_fn=_die_with_parent)
 
     def alive(self) -> bool:
         return self.proc.poll() is None
 
     def tail(self, lines: int = 6) -> str:
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         text = self.log_path.read_text(errors="replace").strip().splitlines()
         return "\n".join(text[-lines:])
 
@@ -140,9 +154,11 @@ class _Node:
 
     def wait(self, timeout: float) -> int | None:
         try:
-            return self.proc.wait(timeout=timeout)
+            code = self.proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             return None
+        self._log.close()
+        return code
 
 
 def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
@@ -174,7 +190,7 @@ def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
     py = sys.executable
     nodes: dict[str, _Node] = {}
     outcomes: list[dict] = []
-    interrupted = False
+    interrupted = completed = False
     failure: str | None = None
     try:
         rec_argv = [py, "-m", "capture.recorder", "--bus", json.dumps(node_bus), "-o", str(record),
@@ -211,6 +227,7 @@ def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
                     progress(f"episode {row['episode']}: {row['outcome']} after {row['steps']} steps "
                              f"({row['seconds']} s of cell time, seed {row['seed']})")
                     if event.last:
+                        completed = True
                         break
             dead = [n for n in nodes.values() if not n.alive() and n.name != "recorder" and n.proc.returncode != 0]
             if dead or not nodes["recorder"].alive():
@@ -218,12 +235,14 @@ def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
                 failure = f"node {who.name} died (exit code {who.proc.returncode}); its last words:\n{who.tail()}"
                 break
             if not nodes["plant"].alive():
+                completed = True
                 break
     except KeyboardInterrupt:
         interrupted = True
         progress("session: interrupted; stopping the nodes and closing the log")
     finally:
-        summary = _shutdown(nodes, interrupted or failure is not None)
+        # Anything but a normal end (Ctrl-C, a dead node, a failed start) stops the workers at once.
+        summary = _shutdown(nodes, not completed or failure is not None)
         episodes_sub.close()
         bus.close()
     summary.update({"log": str(record), "episodes": outcomes, "interrupted": interrupted, "failure": failure,

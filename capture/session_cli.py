@@ -36,6 +36,8 @@ def add_session_parsers(sub) -> None:
                    help="lockstep: the plant waits for each command (default); realtime: 20 Hz, late commands hold")
     p.add_argument("--cell", default="cell0", help="cell name: the key space twincell/<cell>/")
     p.add_argument("--connect", action="append", default=[], help="also connect to this Zenoh endpoint (a router)")
+    p.add_argument("--port", type=int, default=0,
+                   help="loopback port of the session's Zenoh router, for other clients (default: any free one)")
     p.add_argument("--split-size", type=float, help="split the log every this many MB")
     p.add_argument("--split-duration", type=float, help="split the log every this many seconds")
     p.add_argument("--skip-images", action="store_true",
@@ -55,15 +57,19 @@ def _config(args: argparse.Namespace):
 
     return SessionConfig(task=args.task, obstacle=args.obstacle, motion=args.motion, episodes=args.episodes,
                          seed=args.seed, record=args.record, ground_truth=args.ground_truth, cell=args.cell,
-                         connect=tuple(args.connect), planner_mode=args.planner, d_t=args.d_t, d_s=args.d_s,
+                         connect=tuple(args.connect), port=args.port, planner_mode=args.planner, d_t=args.d_t, d_s=args.d_s,
                          policy=args.policy, clock=args.clock, split_size_mb=args.split_size,
                          split_duration_s=args.split_duration, record_images=not args.skip_images)
+
+
+def _exit_code(summary: dict) -> int:
+    return 1 if summary["failure"] else 130 if summary["interrupted"] else 0
 
 
 def _report(summary: dict, as_json: bool) -> int:
     if as_json:
         print(json.dumps(summary))
-        return 0 if not summary["failure"] else 1
+        return _exit_code(summary)
     rows = summary["episodes"]
     counts = {k: sum(r["outcome"] == k for r in rows) for k in ("success", "collision", "overtime", "aborted")}
     print(f"\n{len(rows)} episode(s): " + ", ".join(f"{v} {k}" for k, v in counts.items() if v))
@@ -73,7 +79,7 @@ def _report(summary: dict, as_json: bool) -> int:
               f"{rec.get('lost', '?')} lost, {rec.get('malformed', '?')} malformed)")
     print(f"look at it:  rerun mcap convert {summary['log']} -o session.rrd && rerun session.rrd")
     print(f"node logs:   {summary['node_logs']}")
-    return 0 if not summary["failure"] else 1
+    return _exit_code(summary)
 
 
 def cmd_session(args: argparse.Namespace) -> int:

@@ -136,3 +136,44 @@ def test_a_dead_node_is_reported_and_the_log_kept(tmp_path):
     assert summary["recorder"] is not None and summary["recorder"]["messages"] > 0
     topics = {t for t, _, _ in _messages(log)}
     assert "twincell/cell0/robot/state" in topics and "twincell/cell0/stats/plant" in topics
+
+
+def test_ctrl_c_stops_the_session_cleanly_and_record_records_it_alone(tmp_path):
+    """``twincell record`` joins a running cell by its router's port; Ctrl-C closes both logs whole."""
+    twincell = str(Path(sys.executable).parent / "twincell")
+    port = free_port()
+    session = subprocess.Popen([twincell, "session", "--task", "pick_place", "--episodes", "3", "--ground-truth",
+                                "--record", str(tmp_path / "s.mcap"), "--port", str(port)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not (tmp_path / "s.mcap").exists():
+            time.sleep(0.2)
+        time.sleep(3.0)
+        record = subprocess.Popen([twincell, "record", "-o", str(tmp_path / "r.mcap"), "--cell", "cell0",
+                                   "--connect", f"tcp/127.0.0.1:{port}", "--topics", "robot/**", "episode", "--json"],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(6.0)
+        record.send_signal(signal.SIGINT)
+        out, err = record.communicate(timeout=60)
+        assert record.returncode == 0, err
+        session.send_signal(signal.SIGINT)
+        s_out, s_err = session.communicate(timeout=120)
+    finally:
+        for p in (session,):
+            if p.poll() is None:
+                p.kill()
+    assert session.returncode == 130, s_err
+    assert "interrupted" in s_out
+    rec = json.loads(out.strip().splitlines()[-1])
+    assert rec["messages"] > 50 and rec["lost"] == 0
+    recorded = _messages(tmp_path / "r.mcap")
+    assert {t.split("/", 2)[2] for t, _, _ in recorded} <= {"robot/state", "robot/command", "episode", "stats/recorder"}
+    full = _messages(tmp_path / "s.mcap")
+    from capture.messages import EpisodeEvent, EpisodeOutcome
+
+    ends = [EpisodeEvent.FromString(m.data) for t, m, _ in full if t.endswith("/episode")]
+    assert ends[-1].outcome == EpisodeOutcome.EPISODE_OUTCOME_ABORTED
+    # What the standalone recorder got is exactly what the session's recorder got for those messages.
+    mine = {(t, m.sequence): m.data for t, m, _ in full if t.endswith("robot/state")}
+    assert all(mine[(t, m.sequence)] == m.data for t, m, _ in recorded if t.endswith("robot/state"))
