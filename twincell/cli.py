@@ -189,6 +189,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_session_parsers(sub)
     add_record_parsers(sub)
 
+    from replay.cli import add_replay_parsers
+
+    add_replay_parsers(sub)
+
     add_tune_parser(sub)
 
     p = sub.add_parser("urdf", help="write the generated JAKA Zu3 + gripper URDF for viewers")

@@ -2,7 +2,9 @@
 area, as a real twin knows them from CAD) and takes everything that moves from its inputs: the arm
 from the robot state, the target and the obstacle from the detections (perception's, or the plant's
 true poses with ``--ground-truth``). Never from the plant's own state. It computes D_ro, D_gt, D_gp and
-the stage, and says how old its view is. A grabbed part that the fingers hide moves with the gripper,
+the stage, and says how old its view is. The obstacle's last sighting is carried forward to the robot
+state's time at the velocity of its last two sightings (perception lags a frame or two behind the
+arm: at 10 cm/s that is more than a centimetre). A grabbed part that the fingers hide moves with the gripper,
 as a twin attaches what its robot holds.
 """
 
@@ -22,6 +24,7 @@ from twincell.errors import ConfigError
 __all__ = ["TwinConfig", "TwinCore", "DETECTION_SOURCES"]
 
 DETECTION_SOURCES = {"perception": "perception/detections", "truth": "plant/truth"}
+MAX_PREDICTION = 0.25  # s: the longest the twin carries an obstacle sighting forward
 
 
 @dataclass(frozen=True)
@@ -32,6 +35,7 @@ class TwinConfig:
     motion: str = "1d"
     distance_noise: float = 0.005  # D_n, m
     source: str = "perception"     # or "truth" (--ground-truth)
+    predict: bool = True           # carry the obstacle forward from its last sighting at its measured velocity
 
     def __post_init__(self) -> None:
         if self.source not in DETECTION_SOURCES:
@@ -51,6 +55,9 @@ class TwinCore:
         self.episode = -1
         self._target: np.ndarray | None = None
         self._obstacle: np.ndarray | None = None
+        self._obstacle_seen: np.ndarray | None = None
+        self._obstacle_seen_at: float | None = None
+        self._obstacle_velocity = np.zeros(3)
         self._target_label = ""
 
     def key(self, suffix: str) -> str:
@@ -64,7 +71,9 @@ class TwinCore:
         self.episode = episode
         self.cell.reset(int(event.seed))
         self._target_label = world.get("target_label") or self.cell.task.target_label
-        self._target = self._obstacle = None
+        self._target = self._obstacle = self._obstacle_seen = None
+        self._obstacle_seen_at: float | None = None
+        self._obstacle_velocity = np.zeros(3)
         self._held: np.ndarray | None = None  # the target's pose in the TCP frame while grabbed
         self._seen_at: float | None = None
 
@@ -82,7 +91,12 @@ class TwinCore:
                 if det.label == self._target_label and not target_seen:
                     self._target, target_seen = from_matrix(det.pose), True
                 elif det.kind == "obstacle" and det.label == self.config.obstacle and not obstacle_seen:
-                    self._obstacle, obstacle_seen = from_matrix(det.pose), True
+                    pose = from_matrix(det.pose)
+                    if self._obstacle_seen_at is not None and d.header.stamp > self._obstacle_seen_at:
+                        dt = d.header.stamp - self._obstacle_seen_at
+                        self._obstacle_velocity = (pose[:3, 3] - self._obstacle_seen[:3, 3]) / dt \
+                            if dt <= MAX_PREDICTION else np.zeros(3)
+                    self._obstacle_seen, self._obstacle_seen_at, obstacle_seen = pose, d.header.stamp, True
             self._seen_at = d.header.stamp
             halt, halt_reason = d.halt, d.halt_reason
         q = np.asarray(r.joint_positions, float)
@@ -90,6 +104,11 @@ class TwinCore:
         if not target_seen and self._held is not None and not r.gripper_open:
             # The part in the gripper is hidden by the fingers: it moves with the gripper.
             self._target = tcp @ self._held
+        if self._obstacle_seen is not None:
+            # Where the obstacle is now: the last sighting carried forward at its measured velocity.
+            ahead = min(max(t - self._obstacle_seen_at, 0.0), MAX_PREDICTION) if self.config.predict else 0.0
+            self._obstacle = self._obstacle_seen.copy()
+            self._obstacle[:3, 3] += self._obstacle_velocity * ahead
         s = self.cell.sync(q, r.gripper_width, r.gripper_open, self._obstacle, self._target)
         self._held = np.linalg.inv(tcp) @ s.target_pose if (self.cell.task.grasp and s.manipulated) else None
         n = self.seq.next("twin/state")

@@ -160,3 +160,29 @@ def test_perception_core_on_plant_frames(render_available):
     det = _by(core.process(0, frame[0], (bad, 9), frame[2], frame[3]))["perception/detections"].message
     assert not det.detections and "needs" in det.reason
     assert image_array(frame[0][0]).shape == (480, 640, 3)
+
+
+def test_twin_carries_the_obstacle_forward_from_its_last_sightings():
+    from capture.cores.convert import header
+    from capture.messages import Detection, Detections, RobotState
+
+    plant = PlantCore(PlantConfig(task="button_press", camera=False))
+    twin = TwinCore(TwinConfig(task="button_press", distance_noise=0.0))
+    out = plant.start_episode(0, 4)
+    twin.start_episode(out[0].message, 0)
+    q = plant.state.qpos.tolist()
+
+    def sighting(t, y):
+        pose = np.eye(4)
+        pose[:3, 3] = (0.40, y, 0.18)
+        return Detections(header=header(1, t, 0), detections=[Detection(label="plate", kind="obstacle",
+                                                                         pose=matrix(pose), score=0.9)])
+
+    robot = RobotState(header=header(1, 0.5, 0), joint_positions=q, gripper_width=0.05, gripper_open=True)
+    twin.update((robot, 1), (sighting(0.40, 0.10), 1))
+    robot.header.stamp = 0.6
+    twin.update((robot, 2), (sighting(0.50, 0.11), 2))  # 10 cm/s along y, seen 0.1 s ago
+    robot.header.stamp = 0.7
+    state = twin.update((robot, 3), None)[0].message
+    assert from_matrix(state.obstacle_pose)[1, 3] == pytest.approx(0.13, abs=1e-6)
+    assert state.perception_age == pytest.approx(0.2)

@@ -78,6 +78,17 @@ def test_ground_truth_session_is_recorded_whole_with_provenance(tmp_path):
     assert "twincell.counts" in meta and any(name.endswith(".urdf") for name in attachments)
     printed = _rerun_print(log, tmp_path)
     assert "Transform3D:translation" in printed and "/twincell/cell0/tf" in printed
+    # twincell info reads the same log, whole and then truncated (what a killed recorder leaves).
+    from replay.info import log_info
+
+    info = log_info(log)
+    assert [(e["task"], e["outcome"], e["steps"]) for e in info["episodes"]] == \
+        [("button_press", "success", e["steps"]) for e in summary["episodes"]]
+    assert info["channels"]["twincell/cell0/robot/command"]["messages"] == steps and info["lost"] == 0
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(log.read_bytes()[: log.stat().st_size // 2])
+    damaged = log_info(cut)
+    assert damaged["damage"] and 0 < damaged["messages"] < info["messages"]
 
 
 def test_perception_session_live_subscriber_and_bad_payloads(tmp_path):

@@ -1,0 +1,47 @@
+"""The replay verbs of ``twincell``: ``info`` (more to come: play, verify, whatif, explain, view, datasets)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+__all__ = ["add_replay_parsers"]
+
+
+def add_replay_parsers(sub) -> None:
+    p = sub.add_parser("info", help="what a log holds: channels, counts, duration, metadata, episodes")
+    p.add_argument("log")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_info)
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from replay.info import log_info
+    from twincell.errors import ConfigError
+
+    if not Path(args.log).is_file():
+        raise ConfigError(f"{args.log}: no such log file")
+    info = log_info(args.log)
+    if args.json:
+        print(json.dumps(info))
+        return 0
+    session = info["metadata"].get("session", {})
+    print(f"{info['file']}: {info['bytes'] / 1e6:.1f} MB, format {info['format_version'] or 'not a twincell log'}, "
+          f"{info['messages']} messages over {info['duration_s']:.1f} s; {info['lost']} lost, {info['malformed']} malformed")
+    if session:
+        print(f"session: task {session.get('task')}, obstacle {session.get('obstacle')} {session.get('motion')}, "
+              f"twin fed by {session.get('source')}, clock {session.get('clock')}; "
+              f"source {info['metadata'].get('source', {}).get('revision', '?')}")
+    print(f"\n{'topic':<44}{'schema':<34}{'messages':>9}{'MB':>9}")
+    for topic, c in info["channels"].items():
+        print(f"{topic:<44}{(c['schema'] or c['encoding']):<34}{c['messages']:>9}{c['bytes'] / 1e6:>9.1f}")
+    if info["episodes"]:
+        print(f"\n{'episode':>7}  {'task':<13}{'seed':>12}  {'outcome':<10}{'steps':>6}{'seconds':>9}")
+        for e in info["episodes"]:
+            print(f"{e['episode']:>7}  {e.get('task', '?'):<13}{e.get('seed', 0):>12}  {e.get('outcome', 'running'):<10}"
+                  f"{e.get('steps', 0):>6}{e.get('seconds', 0):>9.2f}")
+    for d in info["damage"]:
+        print(f"damaged at byte {d['offset']}: {d['reason']} (twincell recover {info['file']} -o fixed.mcap)")
+    return 0
