@@ -487,7 +487,9 @@ def view_scores(model: ObjectModel, theta: np.ndarray, points: np.ndarray, point
     pc = np.matmul(s, m.transpose(0, 2, 1)) if s.ndim == 3 else np.matmul(s[None], m.transpose(0, 2, 1))
     pc = pc - np.einsum("bij,bj->bi", m, eye_obj)[:, None, :]
     x, y, z = pc[..., 0], pc[..., 1], pc[..., 2]
-    facing = facing_dot > 0.25 * np.sqrt(x * x + y * y + z * z)
+    # a surface seen at less than about 14 degrees is too oblique to confirm, but a thin obstacle high in
+    # the cell shows its top face at less than that: 6 degrees for it
+    facing = facing_dot > (0.1 if model.kind == "obstacle" else 0.25) * np.sqrt(x * x + y * y + z * z)
     zs = np.where(z > 1e-3, z, 1.0)
     h, w = views.depth.shape
     u = np.rint(views.k[0, 0] * x / zs + views.k[0, 2])
