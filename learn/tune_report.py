@@ -21,16 +21,16 @@ def plot_study(summary: dict, out_dir: str | Path) -> list[Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = [r for r in summary["trials"] if r["value"] is not None]
-    x = [r["number"] + 1 for r in rows]
+    x = [r["number"] for r in rows]
     n_initial = summary["config"]["n_initial"]
     best = summary.get("best")
     short = [r.get("fidelity") == "short" for r in rows]
     paths = []
 
     def shade(ax):
-        ax.axvspan(0.5, n_initial + 0.5, color="grey", alpha=0.12, label="initial design")
+        ax.axvspan(-0.5, n_initial - 0.5, color="grey", alpha=0.12, label="initial design")
         if best:
-            ax.axvline(best["number"] + 1, color="tab:red", linestyle=":", alpha=0.7)
+            ax.axvline(best["number"], color="tab:red", linestyle=":", alpha=0.7)
         ax.set_xlabel("iteration")
         ax.grid(alpha=0.3)
 
@@ -69,7 +69,7 @@ def plot_study(summary: dict, out_dir: str | Path) -> list[Path]:
         ax.scatter([xi for xi, s in zip(x, short) if s], [r["value"] for r, s in zip(rows, short) if s],
                    facecolors="none", edgecolors="tab:blue", label="short run only", zorder=3)
     if best:
-        ax.scatter([best["number"] + 1], [best["value"]], marker="*", s=220, color="tab:red", label="best", zorder=4)
+        ax.scatter([best["number"]], [best["value"]], marker="*", s=220, color="tab:red", label="best", zorder=4)
     shade(ax)
     ax.set_ylabel("Y_BO (lower is better)")
     ax.set_title("(c) objective per iteration")
