@@ -2,7 +2,8 @@
 the same instant in; detections, the perceived poses for viewers and, on a change, a safety event out.
 
 The robot's links (from the tf, as a driver computes them from its encoders) are cut out of the depth
-so that the arm is not taken for an unknown object. An unknown object in the workspace raises a halt;
+so that the arm is not taken for an unknown object, and a blob at the gripper or where a known part was
+last seen is that part seen badly, not a foreign object. An unknown object in the workspace raises a halt;
 the halt clears after ``clear_frames`` frames in a row without one.
 """
 
@@ -27,7 +28,8 @@ class PerceptionNodeConfig:
     cell: str = "cell0"
     clear_frames: int = 3
     link_margin: float = 0.01  # m the robot's link boxes grow by before they are cut out
-    hand_radius: float = 0.04  # m around the TCP where an unknown blob is what the gripper holds
+    hand_radius: float = 0.06  # m around the TCP where an unknown blob is what the gripper holds
+    known_radius: float = 0.035  # m (in x, y) from where a known part was last seen: a blob there is that part
 
     def perception_config(self, width: int, height: int) -> PerceptionConfig:
         return PerceptionConfig(width=width, height=height)
@@ -66,6 +68,7 @@ class PerceptionCore:
         self.halted, self.reason = False, ""
         self.episode: int | None = None
         self._clean_frames = 0
+        self._last_known: dict[str, np.ndarray] = {}  # label -> pose where each known part was last seen
         self._configs: dict[tuple[int, int], PerceptionConfig] = {}
 
     def key(self, suffix: str) -> str:
@@ -74,6 +77,7 @@ class PerceptionCore:
     def start_episode(self, episode: int) -> None:
         """A new episode starts with a clear workspace state."""
         self.episode, self.halted, self.reason, self._clean_frames = episode, False, "", 0
+        self._last_known = {}
 
     def process(self, episode: int, color: tuple[RawImage, int], depth: tuple[RawImage, int],
                 calib: tuple[CameraCalibration, int], tf: tuple[FrameTransforms, int]) -> list[Output]:
@@ -129,19 +133,34 @@ class PerceptionCore:
         frame = CameraFrame(color=color, depth=depth, intrinsics=np.asarray(k.K, float).reshape(3, 3),
                             camera_pose=poses["camera"])
         result = perceive(frame, self._configs[key], exclude_boxes=link_boxes(poses, self.config.link_margin))
-        return self._not_in_hand(result, poses), poses
+        result = self._explain_unknown(result, poses)
+        for d in result.detections:
+            if d.kind != "obstacle":
+                self._last_known[d.label] = d.pose
+        return result, poses
 
-    def _not_in_hand(self, result: PerceptionResult, poses: dict[str, np.ndarray]) -> PerceptionResult:
-        """Drop unknown objects at the gripper: a part it holds, cut up by the fingers' boxes, scores low
-        against every model, and anything else that close to the fingers touches them already."""
+    def _explain_unknown(self, result: PerceptionResult, poses: dict[str, np.ndarray]) -> PerceptionResult:
+        """Unknown blobs that are known parts seen badly are not foreign objects: a blob at the gripper
+        (a part it holds, cut up by the fingers' boxes, scores low against every model; anything else
+        that close touches the fingers already), or where a part of the cell was last seen (a target
+        half hidden by the arm above it, merged with what is left of the fingers)."""
         from planning.zu3 import TCP_OFFSET
 
-        if "gripper_base" not in poses or not result.unknown:
+        if not result.unknown:
             return result
-        g = poses["gripper_base"]
-        tcp = g[:3, 3] + g[:3, 2] * TCP_OFFSET
-        keep = [u for u in result.unknown if np.linalg.norm(np.asarray(u.centroid) - tcp) > self.config.hand_radius]
-        return PerceptionResult(result.detections, keep, result.reason)
+        tcp = None
+        if "gripper_base" in poses:
+            g = poses["gripper_base"]
+            tcp = g[:3, 3] + g[:3, 2] * TCP_OFFSET
+
+        def explained(u) -> bool:
+            c = np.asarray(u.centroid, float)
+            if tcp is not None and np.linalg.norm(c - tcp) <= self.config.hand_radius:
+                return True
+            return any(np.linalg.norm(c[:2] - pose[:2, 3]) <= self.config.known_radius and abs(c[2] - pose[2, 3]) < 0.05
+                       for pose in self._last_known.values())
+
+        return PerceptionResult(result.detections, [u for u in result.unknown if not explained(u)], result.reason)
 
     def _poses(self, result: PerceptionResult, t: float) -> PosesInFrame:
         from scipy.spatial.transform import Rotation

@@ -186,3 +186,23 @@ def test_twin_carries_the_obstacle_forward_from_its_last_sightings():
     state = twin.update((robot, 3), None)[0].message
     assert from_matrix(state.obstacle_pose)[1, 3] == pytest.approx(0.13, abs=1e-6)
     assert state.perception_age == pytest.approx(0.2)
+
+
+def test_unknown_blobs_at_the_gripper_or_a_known_part_do_not_halt():
+    from capture.perception.core import Detection, PerceptionResult, UnknownObject
+
+    core = PerceptionCore()
+    core.start_episode(0)
+    target = np.eye(4)
+    target[:3, 3] = (0.40, 0.10, 0.015)
+    core._last_known["cube"] = target
+    gripper = np.eye(4)
+    gripper[:3, 3] = (0.30, -0.10, 0.25)  # pointing up: the TCP is 10 cm above the flange
+
+    def blob(x, y, z):
+        return UnknownObject(np.array([x, y, z]), np.array([0.04, 0.04, 0.02]), 300, None, 0.0)
+
+    result = PerceptionResult([Detection("plate", np.eye(4), 0.9, 500, "obstacle")],
+                              [blob(0.41, 0.11, 0.02), blob(0.30, -0.10, 0.33), blob(0.45, -0.15, 0.02)])
+    kept = core._explain_unknown(result, {"gripper_base": gripper}).unknown
+    assert [tuple(np.round(u.centroid, 2)) for u in kept] == [(0.45, -0.15, 0.02)]
