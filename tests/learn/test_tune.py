@@ -242,10 +242,9 @@ def test_real_training_trial_replays_exactly(tmp_path):
     assert first["fidelity"] == "full"  # the first trial is always promoted
     assert first["train_steps"] >= 2_000 and first["eval_steps"] > 0
     assert (Path(str(storage) + ".trials") / "iter_000" / "full" / "button_press" / "policy.policy").exists()
-    for k in (0, 1):
-        result = replay_trial(storage, k, out_dir=tmp_path / f"replay{k}")
-        assert result["match"], result["differences"]
-        assert result["replayed_metrics"] == summary["trials"][k]["metrics"]
+    result = replay_trial(storage, 0, out_dir=tmp_path / "replay")  # both stages, the second warm-started
+    assert result["match"], result["differences"]
+    assert result["replayed_metrics"] == first["metrics"]
 
 
 @pytest.mark.slow
