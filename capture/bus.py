@@ -238,11 +238,12 @@ class Bus:
                 names.add(str(reply.ok.key_expr)[len(prefix):])
         return names
 
-    def wait_for_nodes(self, names: set[str], timeout: float) -> set[str]:
-        """Wait until every named node is alive; returns those still missing at the timeout."""
+    def wait_for_nodes(self, names: set[str], timeout: float, stop=None) -> set[str]:
+        """Wait until every named node is alive; returns those still missing at the timeout (or when
+        ``stop``, an Event, is set)."""
         deadline = time.monotonic() + timeout
         missing = set(names)
-        while missing and time.monotonic() < deadline:
+        while missing and time.monotonic() < deadline and not (stop is not None and stop.is_set()):
             missing = set(names) - self.nodes_alive(timeout=0.5)
             if missing:
                 time.sleep(0.05)

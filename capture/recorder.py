@@ -229,9 +229,10 @@ class Recorder:
                     self._writer.tick()
                     continue
                 self._handle(sample)
-            # drain: what is queued now, then what is still in flight, then stop listening
-            quiet_until = time.monotonic() + 0.2
-            while time.monotonic() < quiet_until:
+            # drain: what is queued now, then what is still in flight, then stop listening; a cell that
+            # keeps publishing (``twincell record`` stopped while the cell runs) is cut off after 2 s
+            quiet_until, give_up = time.monotonic() + 0.2, time.monotonic() + 2.0
+            while time.monotonic() < min(quiet_until, give_up):
                 sample = self._next(0.05)
                 if sample is not None:
                     self._handle(sample)

@@ -18,6 +18,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from importlib import metadata as importlib_metadata
@@ -129,7 +130,9 @@ class _Node:
         self.name = name
         self.log_path = logdir / f"{name}.log"
         self._log = open(self.log_path, "w")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # One thread of OpenMP/BLAS per node: each node is a process of its own on a small machine
+        # (Open3D's ICP on these small clouds is twice as fast so when both cores are busy).
+        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
         # Its own process group (a terminal's Ctrl-C reaches the session, which stops the nodes in
         # order), and SIGTERM when the session dies, so that no node outlives it.
         self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE if name == "recorder" else self._log,
@@ -241,10 +244,18 @@ def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
         interrupted = True
         progress("session: interrupted; stopping the nodes and closing the log")
     finally:
-        # Anything but a normal end (Ctrl-C, a dead node, a failed start) stops the workers at once.
-        summary = _shutdown(nodes, not completed or failure is not None)
-        episodes_sub.close()
-        bus.close()
+        # Anything but a normal end (Ctrl-C, a dead node, a failed start) stops the workers at once. A
+        # second Ctrl-C must not cut the shutdown short: that would leave the recorder running.
+        restore = None
+        if threading.current_thread() is threading.main_thread():
+            restore = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            summary = _shutdown(nodes, not completed or failure is not None)
+        finally:
+            if restore is not None:
+                signal.signal(signal.SIGINT, restore)
+            episodes_sub.close()
+            bus.close()
     summary.update({"log": str(record), "episodes": outcomes, "interrupted": interrupted, "failure": failure,
                     "node_logs": str(logdir)})
     if failure:

@@ -82,6 +82,8 @@ class PlantCore:
         self._camera = None
         self._gripper_open = True
         self._q_target = zu3.HOME_Q.copy()
+        self._last = False
+        self._camera_pose: np.ndarray | None = None
         self.outcome = EpisodeOutcome.EPISODE_OUTCOME_UNSPECIFIED
 
     def key(self, suffix: str) -> str:
@@ -156,7 +158,7 @@ class PlantCore:
                               self.seq.next("camera/calibration")))
             self._camera_pose = frame.camera_pose
         poses = dict(self.cell.link_poses())
-        if getattr(self, "_camera_pose", None) is not None:
+        if self._camera_pose is not None:
             poses["camera"] = self._camera_pose
         out.append(Output("tf", transforms(poses, t), self.seq.next("tf")))
         out.append(self._truth(n))

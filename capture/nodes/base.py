@@ -14,7 +14,7 @@ from capture.cores.convert import Output, header
 from capture.messages import EpisodeEvent, Message, NodeStats, TopicCount
 from twincell.errors import ConfigError
 
-__all__ = ["NodeContext", "SessionSettings", "run_node", "log"]
+__all__ = ["NodeContext", "SessionSettings", "Episodes", "run_node", "log"]
 
 CLOCKS = ("lockstep", "realtime")
 
@@ -69,14 +69,35 @@ def log(node: str, message: str) -> None:
     print(f"[{node}] {message}", file=sys.stderr, flush=True)
 
 
+@dataclass
+class Episodes:
+    """The episode events a node has seen: the start of each episode, which one is the session's last,
+    and the episodes the node is done with (their final robot state handled)."""
+
+    starts: dict[int, EpisodeEvent] = field(default_factory=dict)
+    last: int | None = None
+    finished: set[int] = field(default_factory=set)
+
+    def see(self, event: EpisodeEvent) -> None:
+        if event.start:
+            self.starts[event.header.episode] = event
+        elif event.last:
+            self.last = event.header.episode
+
+    @property
+    def session_over(self) -> bool:
+        return self.last is not None and self.last in self.finished
+
+
 class NodeContext:
-    """A node's bus, its publishers by topic, and the stop flag signals set."""
+    """A node's bus, its publishers by topic, the episodes it has seen, and the stop flag signals set."""
 
     def __init__(self, name: str, settings: SessionSettings) -> None:
         self.name, self.settings = name, settings
         self.bus = Bus(BusConfig.from_dict(settings.bus), name)
         self._publishers = {}
         self.stop = threading.Event()
+        self.episodes = Episodes()
         self._malformed_reported: set[str] = set()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: self.stop.set())
@@ -101,6 +122,20 @@ class NodeContext:
     def suffix(self, sample: Sample) -> str:
         return sample.key.split("/", 2)[2]
 
+    def receive(self, sub, types: dict[str, type[Message]], timeout: float) -> tuple[str, Message, Sample] | None:
+        """The next message as (topic suffix, message, sample); None on a timeout or a malformed payload.
+        Episode events are also noted in ``episodes``."""
+        sample = sub.get(timeout=timeout)
+        if sample is None:
+            return None
+        suffix = self.suffix(sample)
+        message = self.decode(sample, types.get(suffix))
+        if message is None:
+            return None
+        if suffix == "episode":
+            self.episodes.see(message)
+        return suffix, message, sample
+
     def publish_stats(self, error: str = "") -> None:
         topics = [TopicCount(topic=k, published=c.published, received=c.received, malformed=c.malformed, lost=c.lost)
                   for k, c in sorted(self.bus.counts.items())]
@@ -110,10 +145,6 @@ class NodeContext:
     def close(self) -> None:
         time.sleep(0.2)  # let the last messages leave before the session closes
         self.bus.close()
-
-
-def is_last_end(event: EpisodeEvent) -> bool:
-    return not event.start and event.last
 
 
 def run_node(name: str, settings: SessionSettings, body) -> int:

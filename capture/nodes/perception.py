@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from capture.cores.perception import PerceptionCore, PerceptionNodeConfig
 from capture.messages import CameraCalibration, EpisodeEvent, FrameTransforms, RawImage, RobotState
-from capture.nodes.base import NodeContext, is_last_end
+from capture.nodes.base import NodeContext
 
 _TYPES = {"camera/color": RawImage, "camera/depth": RawImage, "camera/calibration": CameraCalibration,
           "tf": FrameTransforms, "robot/state": RobotState, "episode": EpisodeEvent}
@@ -22,33 +22,23 @@ def main(ctx: NodeContext) -> None:
     ctx.bus.announce()
     parts: dict[str, dict[int, tuple]] = {k: {} for k in _TYPES if k != "episode"}
     robots: list[tuple] = []   # robot states that name a frame, in order
-    started: set[int] = set()
-    last_episode = None
-    finished: set[int] = set()   # episodes whose final robot state has come
+    episodes = ctx.episodes
     while not ctx.stop.is_set():
-        sample = sub.get(timeout=0.2)
-        if sample is None:
+        got = ctx.receive(sub, _TYPES, 0.2)
+        if got is None:
             continue
-        suffix = ctx.suffix(sample)
-        msg = ctx.decode(sample, _TYPES.get(suffix))
-        if msg is None:
-            continue
-        if suffix == "episode":
-            if msg.start:
-                started.add(msg.header.episode)
-            elif is_last_end(msg):
-                last_episode = msg.header.episode
-        elif suffix == "robot/state":
+        suffix, msg, sample = got
+        if suffix == "robot/state":
             if msg.camera_sequence:
                 robots.append((msg, sample.sequence))
             if msg.final:
-                finished.add(msg.header.episode)
-        else:
+                episodes.finished.add(msg.header.episode)
+        elif suffix != "episode":
             store = parts[suffix]
             store[sample.sequence] = (msg, sample.sequence)
             if len(store) > _KEEP:
                 store.pop(min(store))
-        while robots and robots[0][0].header.episode in started:
+        while robots and robots[0][0].header.episode in episodes.starts:
             robot, r_seq = robots[0]
             c = robot.camera_sequence
             have = [parts[k].get(c) for k in ("camera/color", "camera/depth", "camera/calibration")]
@@ -62,6 +52,6 @@ def main(ctx: NodeContext) -> None:
             if robot.header.episode != core.episode:
                 core.start_episode(robot.header.episode)
             ctx.publish(core.process(robot.header.episode, *have, tf))
-        if last_episode is not None and last_episode in finished and not robots:
+        if episodes.session_over and not robots:
             return
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from capture.cores.planner import PlannerConfig, PlannerCore
 from capture.messages import EpisodeEvent, RobotState, TwinState
-from capture.nodes.base import NodeContext, is_last_end, log
+from capture.nodes.base import NodeContext, log
 from learn.reward import RewardConfig
 
 
@@ -24,42 +24,32 @@ def main(ctx: NodeContext) -> None:
     types = {"twin/state": TwinState, "robot/state": RobotState, "episode": EpisodeEvent}
     sub = ctx.bus.subscribe(*types)
     ctx.bus.announce()
-    starts: dict[int, EpisodeEvent] = {}
     robots: dict[tuple[int, int], tuple] = {}  # (episode, step) -> (robot state, sequence)
     twins: list[tuple] = []
-    last_episode, halted = None, False
-    finished: set[int] = set()
+    episodes, halted = ctx.episodes, False
     while not ctx.stop.is_set():
-        sample = sub.get(timeout=0.2)
-        if sample is None:
+        got = ctx.receive(sub, types, 0.2)
+        if got is None:
             continue
-        suffix = ctx.suffix(sample)
-        msg = ctx.decode(sample, types.get(suffix))
-        if msg is None:
-            continue
-        if suffix == "episode":
-            if msg.start:
-                starts[msg.header.episode] = msg
-            elif is_last_end(msg):
-                last_episode = msg.header.episode
-        elif suffix == "robot/state":
+        suffix, msg, sample = got
+        if suffix == "robot/state":
             robots[(msg.header.episode, msg.step)] = (msg, sample.sequence)
-        else:
+        elif suffix == "twin/state":
             twins.append((msg, sample.sequence))
         while twins:
             twin = twins[0]
             episode = twin[0].header.episode
             if episode != core.episode:
-                if episode not in starts:
+                if episode not in episodes.starts:
                     break
-                core.start_episode(starts.pop(episode), episode)
+                core.start_episode(episodes.starts.pop(episode), episode)
                 halted = False
             robot = robots.pop((episode, twin[0].step), None)
             if robot is None:
                 break
             twins.pop(0)
             if robot[0].final:  # the episode is over: nothing to command
-                finished.add(episode)
+                episodes.finished.add(episode)
                 continue
             if twin[0].halt != halted:
                 halted = twin[0].halt
@@ -68,5 +58,5 @@ def main(ctx: NodeContext) -> None:
             ctx.publish(core.decide(twin, robot))
             for key in [k for k in robots if k[0] < episode or (k[0] == episode and k[1] < twin[0].step)]:
                 del robots[key]
-        if last_episode is not None and last_episode in finished:
+        if episodes.session_over:
             return

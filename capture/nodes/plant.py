@@ -19,7 +19,9 @@ def main(ctx: NodeContext) -> None:
                                  width=s.width, height=s.height))
     commands = ctx.bus.subscribe("robot/command")
     ctx.bus.announce()
-    missing = ctx.bus.wait_for_nodes(EXPECTED[s.source], timeout=60.0)
+    missing = ctx.bus.wait_for_nodes(EXPECTED[s.source], timeout=60.0, stop=ctx.stop)
+    if ctx.stop.is_set():
+        return
     if missing:
         raise RuntimeError(f"nodes {sorted(missing)} did not come up within 60 s")
     time.sleep(0.3)  # their subscriptions reach this session's routing tables

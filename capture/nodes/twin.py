@@ -15,7 +15,7 @@ import time
 
 from capture.cores.twin_update import TwinConfig, TwinCore
 from capture.messages import Detections, EpisodeEvent, RobotState
-from capture.nodes.base import NodeContext, is_last_end, log
+from capture.nodes.base import NodeContext, log
 
 
 def main(ctx: NodeContext) -> None:
@@ -26,42 +26,33 @@ def main(ctx: NodeContext) -> None:
     types = {"robot/state": RobotState, det_topic: Detections, "episode": EpisodeEvent}
     sub = ctx.bus.subscribe(*types)
     ctx.bus.announce()
-    starts: dict[int, EpisodeEvent] = {}
+    episodes = ctx.episodes
     pending: list[tuple] = []       # (robot state, sequence, arrival)
     latest = None                   # (detections, sequence) of the current episode
     by_camera: dict[int, tuple] = {}
     by_robot_seq: dict[int, tuple] = {}
-    last_episode, late = None, 0
+    late = 0
     first_frame = newest_frame = 0
     lag = s.perception_lag if s.clock == "lockstep" else 0
-    finished: set[int] = set()
     wait = s.perception_timeout if s.clock == "lockstep" else 0.2
     while not ctx.stop.is_set():
-        sample = sub.get(timeout=0.05)
-        if sample is not None:
-            suffix = ctx.suffix(sample)
-            msg = ctx.decode(sample, types.get(suffix))
-            if msg is None:
-                continue
-            if suffix == "episode":
-                if msg.start:
-                    starts[msg.header.episode] = msg
-                elif is_last_end(msg):
-                    last_episode = msg.header.episode
-            elif suffix == det_topic:
+        got = ctx.receive(sub, types, 0.05)
+        if got is not None:
+            suffix, msg, sample = got
+            if suffix == det_topic:
                 if msg.ground_truth:
                     by_robot_seq[msg.header.inputs[0].sequence if msg.header.inputs else 0] = (msg, sample.sequence)
                 else:
                     by_camera[msg.camera_sequence] = (msg, sample.sequence)
-            else:
+            elif suffix == "robot/state":
                 pending.append((msg, sample.sequence, time.monotonic()))
         while pending:
             robot, r_seq, since = pending[0]
             episode = robot.header.episode
             if episode != core.episode:
-                if episode not in starts:
+                if episode not in episodes.starts:
                     break
-                core.start_episode(starts.pop(episode), episode)
+                core.start_episode(episodes.starts.pop(episode), episode)
                 latest, first_frame, newest_frame = None, 0, 0
             if robot.camera_sequence:
                 newest_frame = robot.camera_sequence
@@ -81,9 +72,9 @@ def main(ctx: NodeContext) -> None:
             ctx.publish(core.update((robot, r_seq), det if det is not None else latest))
             latest = det if det is not None else latest
             if robot.final:
-                finished.add(episode)
+                episodes.finished.add(episode)
             by_robot_seq.pop(r_seq, None)
             for cam in [c for c in by_camera if c < wanted]:
                 del by_camera[cam]
-        if last_episode is not None and last_episode in finished:
+        if episodes.session_over:
             return

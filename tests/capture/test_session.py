@@ -153,7 +153,7 @@ def test_ctrl_c_stops_the_session_cleanly_and_record_records_it_alone(tmp_path):
     """``twincell record`` joins a running cell by its router's port; Ctrl-C closes both logs whole."""
     twincell = str(Path(sys.executable).parent / "twincell")
     port = free_port()
-    session = subprocess.Popen([twincell, "session", "--task", "pick_place", "--episodes", "3", "--ground-truth",
+    session = subprocess.Popen([twincell, "session", "--task", "pick_place", "--episodes", "30", "--ground-truth",
                                 "--record", str(tmp_path / "s.mcap"), "--port", str(port)],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
