@@ -229,7 +229,7 @@ def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
                     outcomes.append(row)
                     progress(f"episode {row['episode']}: {row['outcome']} after {row['steps']} steps "
                              f"({row['seconds']} s of cell time, seed {row['seed']})")
-                    if event.last:
+                    if event.last and len(outcomes) == config.episodes:
                         completed = True
                         break
             dead = [n for n in nodes.values() if not n.alive() and n.name != "recorder" and n.proc.returncode != 0]
@@ -237,8 +237,12 @@ def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
                 who = dead[0] if dead else nodes["recorder"]
                 failure = f"node {who.name} died (exit code {who.proc.returncode}); its last words:\n{who.tail()}"
                 break
-            if not nodes["plant"].alive():
-                completed = True
+            if sample is None and not nodes["plant"].alive():  # (its last events are in by now)
+                if len(outcomes) < config.episodes:
+                    failure = (f"the plant stopped after {len(outcomes)} of {config.episodes} episodes "
+                               f"(exit code {nodes['plant'].proc.returncode}):\n{nodes['plant'].tail()}")
+                else:
+                    completed = True
                 break
     except KeyboardInterrupt:
         interrupted = True

@@ -174,7 +174,7 @@ def test_ctrl_c_stops_the_session_cleanly_and_record_records_it_alone(tmp_path):
         for p in (session,):
             if p.poll() is None:
                 p.kill()
-    assert session.returncode == 130, s_err
+    assert session.returncode == 130, (s_out, s_err)
     assert "interrupted" in s_out
     rec = json.loads(out.strip().splitlines()[-1])
     assert rec["messages"] > 50 and rec["lost"] == 0
