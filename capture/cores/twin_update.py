@@ -5,7 +5,8 @@ true poses with ``--ground-truth``). Never from the plant's own state. It comput
 the stage, and says how old its view is. The obstacle's last sighting is carried forward to the robot
 state's time at the velocity of its last two sightings (perception lags a frame or two behind the
 arm: at 10 cm/s that is more than a centimetre). A grabbed part that the fingers hide moves with the gripper,
-as a twin attaches what its robot holds.
+as a twin attaches what its robot holds; with the gripper at the part, a perceived pose that jumps is a
+view of the part behind the fingers, not a move, and is not taken.
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ __all__ = ["TwinConfig", "TwinCore", "DETECTION_SOURCES"]
 
 DETECTION_SOURCES = {"perception": "perception/detections", "truth": "plant/truth"}
 MAX_PREDICTION = 0.25  # s: the longest the twin carries an obstacle sighting forward
+NEAR_TARGET = 0.04     # m from the TCP within which the fingers hide the target from the camera
+TARGET_JUMP = 0.01     # m a perceived target may move between frames while the gripper is at it
 
 
 @dataclass(frozen=True)
@@ -84,12 +87,18 @@ class TwinCore:
         inputs = [(self.key("robot/state"), r_seq)]
         target_seen = obstacle_seen = halt = False
         halt_reason = ""
+        q = np.asarray(r.joint_positions, float)
+        tcp = tcp_pose(q)
+        carried = self._held is not None and not r.gripper_open
         if detections is not None:
             d, d_seq = detections
             inputs.append((self.key(self.config.detections_topic), d_seq))
             for det in sorted(d.detections, key=lambda x: -x.score):
                 if det.label == self._target_label and not target_seen:
-                    self._target, target_seen = from_matrix(det.pose), True
+                    target_seen = True
+                    pose = from_matrix(det.pose)
+                    if self._believe(pose, tcp, carried):
+                        self._target = pose
                 elif det.kind == "obstacle" and det.label == self.config.obstacle and not obstacle_seen:
                     pose = from_matrix(det.pose)
                     if self._obstacle_seen_at is not None and d.header.stamp > self._obstacle_seen_at:
@@ -99,9 +108,7 @@ class TwinCore:
                     self._obstacle_seen, self._obstacle_seen_at, obstacle_seen = pose, d.header.stamp, True
             self._seen_at = d.header.stamp
             halt, halt_reason = d.halt, d.halt_reason
-        q = np.asarray(r.joint_positions, float)
-        tcp = tcp_pose(q)
-        if not target_seen and self._held is not None and not r.gripper_open:
+        if carried and (self.config.source != "truth" or not target_seen):
             # The part in the gripper is hidden by the fingers: it moves with the gripper.
             self._target = tcp @ self._held
         if self._obstacle_seen is not None:
@@ -122,6 +129,18 @@ class TwinCore:
             perception_age=t - self._seen_at if self._seen_at is not None else float("inf"), task_done=s.success,
             halt=halt, halt_reason=halt_reason)
         return [Output("twin/state", msg, n), Output("twin/scene", self._scene(s, t), self.seq.next("twin/scene"))]
+
+    def _believe(self, pose: np.ndarray, tcp: np.ndarray, carried: bool) -> bool:
+        """Whether to take a perceived target pose. True poses always; a perceived one neither while the
+        part is in the gripper (what shows between the fingers is not the part's pose) nor when, with
+        the gripper at the part, it jumps by more than ``TARGET_JUMP`` (the fingers hide most of it)."""
+        if self.config.source == "truth":
+            return True
+        if carried:
+            return False
+        if self._target is not None and np.linalg.norm(tcp[:3, 3] - self._target[:3, 3]) < NEAR_TARGET:
+            return bool(np.linalg.norm(pose[:3, 3] - self._target[:3, 3]) <= TARGET_JUMP)
+        return True
 
     def _scene(self, s, t: float) -> SceneUpdate:
         """The twin's target and obstacle as boxes, for viewers."""

@@ -206,3 +206,34 @@ def test_unknown_blobs_at_the_gripper_or_a_known_part_do_not_halt():
                               [blob(0.41, 0.11, 0.02), blob(0.30, -0.10, 0.33), blob(0.45, -0.15, 0.02)])
     kept = core._explain_unknown(result, {"gripper_base": gripper}).unknown
     assert [tuple(np.round(u.centroid, 2)) for u in kept] == [(0.45, -0.15, 0.02)]
+
+
+def test_twin_does_not_take_a_target_that_jumps_behind_the_fingers():
+    from capture.cores.convert import header
+    from capture.messages import Detection, Detections, RobotState
+    from planning.kinematics import ik_tcp_nearest
+    from twin.tasks import down_pose
+
+    plant = PlantCore(PlantConfig(task="drawer_open", camera=False))
+    twin = TwinCore(TwinConfig(task="drawer_open", distance_noise=0.0))
+    out = plant.start_episode(0, 4)
+    twin.start_episode(out[0].message, 0)
+    handle = plant.state.target_pose
+
+    def seen(pose, t):
+        return Detections(header=header(1, t, 0), detections=[Detection(label="drawer_handle", kind="target",
+                                                                         pose=matrix(pose), score=0.9)])
+
+    def robot_at(tcp_position, t):
+        q = ik_tcp_nearest(down_pose(tcp_position), plant.state.qpos).q
+        return RobotState(header=header(1, t, 0), joint_positions=q.tolist(), gripper_width=0.05, gripper_open=True)
+
+    far = handle[:3, 3] + np.array([0.0, 0.0, 0.15])
+    twin.update((robot_at(far, 0.1), 1), (seen(handle, 0.1), 1))
+    jumped = handle.copy()
+    jumped[0, 3] -= 0.03  # 3 cm toward the robot: the drawer did not move, the fingers hide the handle
+    at = handle[:3, 3] + np.array([0.0, 0.0, 0.01])
+    state = twin.update((robot_at(at, 0.2), 2), (seen(jumped, 0.2), 2))[0].message
+    assert np.allclose(from_matrix(state.target_pose)[:3, 3], handle[:3, 3], atol=1e-3)
+    state = twin.update((robot_at(far, 0.3), 3), (seen(jumped, 0.3), 3))[0].message  # seen from afar: taken
+    assert from_matrix(state.target_pose)[0, 3] == pytest.approx(jumped[0, 3], abs=1e-3)
