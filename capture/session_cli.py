@@ -82,8 +82,18 @@ def _report(summary: dict, as_json: bool) -> int:
     return _exit_code(summary)
 
 
+def _catch_ctrl_c() -> None:
+    """Ctrl-C raises KeyboardInterrupt even when this process was started with SIGINT ignored (as a
+    non-interactive shell starts background jobs): the session must always be able to stop cleanly."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def cmd_session(args: argparse.Namespace) -> int:
     from capture.session import run_session
+
+    _catch_ctrl_c()
 
     return _report(run_session(_config(args), progress=(lambda line: None) if args.json else print), args.json)
 
@@ -93,6 +103,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     from capture.session import SessionConfig, run_session
 
+    _catch_ctrl_c()
     record = args.record or str(Path.cwd() / time.strftime("twincell-demo-%Y%m%d-%H%M%S.mcap"))
     config = SessionConfig(task="pick_place", obstacle="plate", motion="1d", episodes=args.episodes, record=record)
     return _report(run_session(config, progress=(lambda line: None) if args.json else print), args.json)
