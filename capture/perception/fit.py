@@ -20,7 +20,13 @@ __all__ = ["model_sdf", "refine", "view_scores", "fit_model", "model_sdf_jac", "
 
 
 def open3d():
-    """The open3d module (imported on first use: it takes a while to load)."""
+    """The open3d module (imported on first use: it takes a while to load). Its OpenMP sums (ICP's normal
+    equations) come out in an order that depends on the threads, which made two calls on one frame
+    differ in the last bits; one thread (set before Open3D's runtime starts, unless the user chose) keeps
+    ``perceive`` a pure function, and is faster on these small clouds besides."""
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
         import open3d as o3d  # noqa: PLC0415
     except ImportError as exc:
