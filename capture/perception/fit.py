@@ -22,8 +22,9 @@ __all__ = ["model_sdf", "refine", "view_scores", "fit_model", "model_sdf_jac", "
 def open3d():
     """The open3d module (imported on first use: it takes a while to load). Its OpenMP sums (ICP's normal
     equations) come out in an order that depends on the threads, which made two calls on one frame
-    differ in the last bits; one thread (set before Open3D's runtime starts, unless the user chose) keeps
-    ``perceive`` a pure function, and is faster on these small clouds besides."""
+    differ in the last bits. One thread keeps ``perceive`` a pure function (and is faster on these small
+    clouds): set ``OMP_NUM_THREADS=1`` before the process loads any OpenMP library (torch and sapien do);
+    the session's nodes and ``scripts/test.sh`` do, and this default only helps when nothing did earlier."""
     import os
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
