@@ -10,10 +10,11 @@ from google.protobuf.timestamp_pb2 import Timestamp
 
 from capture.messages import (CameraCalibration, Detection, Detections, FrameTransforms, Header, Matrix4, Message,
                               RawImage, UnknownObject)
+from planning.transforms import matrix_to_quat, quat_to_matrix
 from twincell.errors import ConfigError
 
 __all__ = ["Output", "Sequencer", "matrix", "from_matrix", "stamp", "header", "color_image", "depth_image",
-           "calibration", "transforms", "detections_message", "image_array", "ref"]
+           "calibration", "transforms", "tf_poses", "set_pose", "detections_message", "image_array", "ref"]
 
 
 class Output(NamedTuple):
@@ -95,12 +96,23 @@ def calibration(k: np.ndarray, width: int, height: int, t: float) -> CameraCalib
                              R=np.eye(3).reshape(9).tolist(), P=p.reshape(12).tolist())
 
 
-def _quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of a rotation matrix."""
-    from scipy.spatial.transform import Rotation
+def set_pose(msg, m: np.ndarray) -> None:
+    """Fill a Foxglove Pose (position, orientation as x, y, z, w) from a 4x4 transform."""
+    msg.position.x, msg.position.y, msg.position.z = (float(v) for v in m[:3, 3])
+    w, x, y, z = matrix_to_quat(m[:3, :3])
+    msg.orientation.x, msg.orientation.y, msg.orientation.z, msg.orientation.w = float(x), float(y), float(z), float(w)
 
-    x, y, z, w = Rotation.from_matrix(r).as_quat()
-    return float(x), float(y), float(z), float(w)
+
+def tf_poses(msg: FrameTransforms) -> dict[str, np.ndarray]:
+    """child frame → 4x4 world pose of a FrameTransforms message (all from the world)."""
+    out = {}
+    for tf in msg.transforms:
+        m = np.eye(4)
+        r = tf.rotation
+        m[:3, :3] = quat_to_matrix([r.w, r.x, r.y, r.z])
+        m[:3, 3] = (tf.translation.x, tf.translation.y, tf.translation.z)
+        out[tf.child_frame_id] = m
+    return out
 
 
 def transforms(poses: dict[str, np.ndarray], t: float, parent: str = "world") -> FrameTransforms:
@@ -112,8 +124,8 @@ def transforms(poses: dict[str, np.ndarray], t: float, parent: str = "world") ->
         tf.timestamp.CopyFrom(ts)
         tf.parent_frame_id, tf.child_frame_id = parent, name
         tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in m[:3, 3])
-        q = _quaternion(m[:3, :3])
-        tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = q
+        w, x, y, z = matrix_to_quat(m[:3, :3])
+        tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = float(x), float(y), float(z), float(w)
     return msg
 
 

@@ -13,14 +13,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capture.cores.convert import Output, Sequencer, detections_message, header, image_array, stamp
-from capture.messages import (CameraCalibration, Detections, FrameTransforms, PosesInFrame, RawImage, SafetyEvent,
+from capture.cores.convert import (Output, Sequencer, detections_message, header, image_array, set_pose, stamp,
+                                   tf_poses)
+from capture.messages import (CameraCalibration, FrameTransforms, PosesInFrame, RawImage, SafetyEvent,
                               topic_key)
 from capture.perception.camera import CameraFrame
 from capture.perception.core import PerceptionConfig, PerceptionResult, perceive
 from twincell.errors import ConfigError
 
-__all__ = ["PerceptionNodeConfig", "PerceptionCore", "tf_poses", "link_boxes"]
+__all__ = ["PerceptionNodeConfig", "PerceptionCore", "link_boxes"]
 
 
 @dataclass(frozen=True)
@@ -33,20 +34,6 @@ class PerceptionNodeConfig:
 
     def perception_config(self, width: int, height: int) -> PerceptionConfig:
         return PerceptionConfig(width=width, height=height)
-
-
-def tf_poses(msg: FrameTransforms) -> dict[str, np.ndarray]:
-    """child frame → 4x4 world pose of a FrameTransforms message (all from the world)."""
-    from scipy.spatial.transform import Rotation
-
-    out = {}
-    for tf in msg.transforms:
-        m = np.eye(4)
-        r = tf.rotation
-        m[:3, :3] = Rotation.from_quat([r.x, r.y, r.z, r.w]).as_matrix()
-        m[:3, 3] = (tf.translation.x, tf.translation.y, tf.translation.z)
-        out[tf.child_frame_id] = m
-    return out
 
 
 def link_boxes(poses: dict[str, np.ndarray], margin: float) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -163,14 +150,9 @@ class PerceptionCore:
         return PerceptionResult(result.detections, [u for u in result.unknown if not explained(u)], result.reason)
 
     def _poses(self, result: PerceptionResult, t: float) -> PosesInFrame:
-        from scipy.spatial.transform import Rotation
-
         msg = PosesInFrame(timestamp=stamp(t), frame_id="world")
         for det in result.detections:
-            p = msg.poses.add()
-            p.position.x, p.position.y, p.position.z = (float(v) for v in det.pose[:3, 3])
-            x, y, z, w = Rotation.from_matrix(det.pose[:3, :3]).as_quat()
-            p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = float(x), float(y), float(z), float(w)
+            set_pose(msg.poses.add(), det.pose)
         return msg
 
     def _safety(self, halt: bool, reason: str, result: PerceptionResult, t: float, episode: int, inputs) -> Output:
@@ -179,13 +161,3 @@ class PerceptionCore:
         return Output("safety", SafetyEvent(header=header(n, t, episode, inputs), halt=halt, reason=reason,
                                             unknown=unknown), n)
 
-
-def detections_result(msg: Detections) -> dict[str, np.ndarray]:
-    """label → pose of a Detections message (the best-scored per label)."""
-    from capture.cores.convert import from_matrix
-
-    best: dict[str, tuple[float, np.ndarray]] = {}
-    for d in msg.detections:
-        if d.label not in best or d.score > best[d.label][0]:
-            best[d.label] = (d.score, from_matrix(d.pose))
-    return {k: v[1] for k, v in best.items()}

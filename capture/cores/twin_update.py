@@ -16,10 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capture.cores.convert import Output, Sequencer, from_matrix, header, matrix
+from capture.cores.convert import Output, Sequencer, from_matrix, header, matrix, set_pose, stamp
 from capture.messages import Detections, EpisodeEvent, RobotState, SceneUpdate, TwinState, topic_key
 from planning.kinematics import tcp_pose
 from twin.cell import Cell, CellConfig
+from twin.obstacle import obstacle_half_extents
 from twincell.errors import ConfigError
 
 __all__ = ["TwinConfig", "TwinCore", "DETECTION_SOURCES"]
@@ -144,23 +145,16 @@ class TwinCore:
 
     def _scene(self, s, t: float) -> SceneUpdate:
         """The twin's target and obstacle as boxes, for viewers."""
-        from capture.cores.convert import stamp
-        from twin.obstacle import obstacle_half_extents
-
         scene = SceneUpdate()
         items = [("target", s.target_pose, np.array([0.015, 0.015, 0.015]), (0.9, 0.3, 0.2))]
         if self._obstacle is not None:
             items.append(("obstacle", s.obstacle_pose, obstacle_half_extents(self.config.obstacle), (0.2, 0.5, 0.9)))
         for name, pose, half, rgb in items:
-            from scipy.spatial.transform import Rotation
-
             e = scene.entities.add()
             e.timestamp.CopyFrom(stamp(t))
             e.frame_id, e.id = "world", f"twin/{name}"
             cube = e.cubes.add()
-            cube.pose.position.x, cube.pose.position.y, cube.pose.position.z = (float(v) for v in pose[:3, 3])
-            x, y, z, w = Rotation.from_matrix(pose[:3, :3]).as_quat()
-            cube.pose.orientation.x, cube.pose.orientation.y, cube.pose.orientation.z, cube.pose.orientation.w = x, y, z, w
+            set_pose(cube.pose, pose)
             cube.size.x, cube.size.y, cube.size.z = (float(2 * h) for h in half)
             cube.color.r, cube.color.g, cube.color.b, cube.color.a = (*rgb, 0.6)
         return scene
