@@ -13,7 +13,7 @@ Stages (each frame's time is split by timing the core's stage functions; ``other
 Open3D ICP, outline refinement and the plate fits), ``labels`` (the top-10 view scores per model).
 The per-frame figures are medians over the frames; ``fps`` is frames over total time; the ``cpu`` figures
 are the same from this process's CPU time (other load on a shared machine inflates wall-clock time, not
-these). Open3D's ICP runs on OpenMP threads: ``OMP_NUM_THREADS=1`` is faster for these small clouds.
+these). Perception runs Open3D on one thread (deterministic, and faster for these small clouds).
 """
 
 from __future__ import annotations

@@ -130,8 +130,7 @@ class _Node:
         self.name = name
         self.log_path = logdir / f"{name}.log"
         self._log = open(self.log_path, "w")
-        # One thread of OpenMP/BLAS per node: each node is a process of its own on a small machine
-        # (Open3D's ICP on these small clouds is twice as fast so when both cores are busy).
+        # One thread of OpenMP/BLAS per node: each node is a process of its own on a small machine.
         env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
         # Its own process group (a terminal's Ctrl-C reaches the session, which stops the nodes in
         # order), and SIGTERM when the session dies, so that no node outlives it.

@@ -20,19 +20,19 @@ __all__ = ["model_sdf", "refine", "view_scores", "fit_model", "model_sdf_jac", "
 
 
 def open3d():
-    """The open3d module (imported on first use: it takes a while to load). Its OpenMP sums (ICP's normal
-    equations) come out in an order that depends on the threads, which made two calls on one frame
-    differ in the last bits. One thread keeps ``perceive`` a pure function (and is faster on these small
-    clouds): set ``OMP_NUM_THREADS=1`` before the process loads any OpenMP library (torch and sapien do);
-    the session's nodes and ``scripts/test.sh`` do, and this default only helps when nothing did earlier."""
-    import os
-
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    """The open3d module (imported on first use: it takes a while to load), limited to one thread. Open3D
+    0.20 sums ICP's normal equations with a TBB ``parallel_reduce`` whose split depends on the threads'
+    timing, so two calls on one frame differed in the last bits (227 distinct results in 300 repeats of
+    one registration); ``OMP_NUM_THREADS`` does not reach TBB. One thread keeps ``perceive`` a pure
+    function and is faster on these small clouds. The limit is process-wide: it holds for every Open3D
+    call in the process."""
     try:
         import open3d as o3d  # noqa: PLC0415
     except ImportError as exc:
         raise DependencyNotInstalled("perception needs open3d: pip install open3d==0.20.* (and the system library "
                                      "libusb-1.0-0: apt-get install libusb-1.0-0)") from exc
+    if o3d.utility.get_max_threads() != 1:
+        o3d.utility.set_max_threads(1)
     return o3d
 
 

@@ -225,6 +225,24 @@ def test_open3d_icp_recovers_a_displaced_pose():
         assert got[2] == truth[2]  # a fixed parameter stays fixed
 
 
+def test_open3d_icp_gives_the_same_bytes_every_call():
+    # Open3D sums ICP's normal equations in a TBB parallel_reduce: on two threads its split, and so the
+    # last bits of the pose, changed from call to call (4 distinct results in 60 repeats here) until perception
+    # limited Open3D to one thread.
+    from capture.perception.fit import icp_refine, open3d, point_cloud
+
+    rng = np.random.default_rng(4)
+    model = MODELS["bicylinder"]
+    truth = _theta(model)
+    cloud = point_cloud(_visible_points(model, truth, rng, sigma=0.0005, n=1500))
+    start = truth.copy()
+    start[:2] += (0.002, -0.0015)
+    start[3] += math.radians(4)
+    results = {icp_refine(model, cloud, start).tobytes() for _ in range(100)}
+    assert open3d().utility.get_max_threads() == 1
+    assert len(results) == 1
+
+
 def test_projective_refinement_has_no_noise_bias():
     """Depth noise runs along the camera rays; fitting each point along its own ray keeps the bicylinder's
     yaw unbiased where nearest-surface residuals pull it toward the far side."""
