@@ -117,10 +117,15 @@ class TopicCounts:
 
 
 class Publisher:
-    """A topic's publisher: numbers its messages from 1 and stamps the publish time."""
+    """A topic's publisher: numbers its messages from 1 and stamps the publish time.
 
-    def __init__(self, bus: "Bus", suffix: str) -> None:
-        self.key = topic_key(bus.config.cell, suffix)
+    ``key`` instead of ``suffix``: publish on that full key, whatever cell it names (playback keeps a
+    log's own keys)."""
+
+    def __init__(self, bus: "Bus", suffix: str | None = None, *, key: str | None = None) -> None:
+        if (suffix is None) == (key is None):
+            raise ConfigError("a publisher takes a topic suffix or a full key, one of the two")
+        self.key = topic_key(bus.config.cell, suffix) if key is None else key
         self._bus = bus
         self._pub = bus.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK,
                                                   reliability=zenoh.Reliability.RELIABLE)
@@ -128,7 +133,7 @@ class Publisher:
 
     def put(self, message: Message | bytes, sequence: int | None = None) -> int:
         """Publish a message (or its bytes, as they are); returns the sequence number it went with."""
-        payload = message if isinstance(message, (bytes, bytearray)) else message.SerializeToString()
+        payload = message if isinstance(message, (bytes, bytearray)) else message.SerializeToString(deterministic=True)
         self.sequence = self.sequence + 1 if sequence is None else int(sequence)
         self._pub.put(bytes(payload), attachment=pack_attachment(self.sequence, time.time_ns()))
         self._bus.counts[self.key].published += 1
@@ -137,6 +142,10 @@ class Publisher:
     def next_sequence(self) -> int:
         """The sequence number the next ``put`` will use (cores write it into their headers)."""
         return self.sequence + 1
+
+    def matched(self) -> bool:
+        """Whether a subscriber to this key is known now (what is put before that goes to nobody)."""
+        return bool(self._pub.matching_status.matching)
 
 
 class Subscription:

@@ -62,6 +62,11 @@ class SessionConfig:
     split_duration_s: float | None = None
     max_steps: int = 1500
     record_images: bool = True           # False: every topic but the camera's colour and depth (long runs)
+    camera_hz: float = 12.0
+    width: int = 640
+    height: int = 480
+    foreign: str | None = None           # an unknown object in the plant's cell (FOREIGN_KINDS) ...
+    foreign_steps: tuple[int, int] = (0, 0)  # ... from control step A until step B
 
     def seeds(self) -> list[int]:
         """Evaluation seeds (never a training seed), as ``twincell eval`` uses them."""
@@ -176,7 +181,13 @@ def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
     settings = SessionSettings(bus=node_bus, task=config.task, obstacle=config.obstacle, motion=config.motion,
                                episodes=config.episodes, seeds=tuple(config.seeds()),
                                source="truth" if config.ground_truth else "perception", planner=planner,
-                               clock=config.clock, max_steps=config.max_steps)
+                               clock=config.clock, max_steps=config.max_steps, camera_hz=config.camera_hz,
+                               width=config.width, height=config.height, foreign=config.foreign,
+                               foreign_steps=tuple(config.foreign_steps))
+    from capture.cores.plant import PlantConfig
+
+    PlantConfig(task=config.task, max_steps=config.max_steps, camera_hz=config.camera_hz, width=config.width,
+                height=config.height, foreign=config.foreign, foreign_steps=tuple(config.foreign_steps))  # its checks, now
     record = Path(config.record).resolve()
     record.parent.mkdir(parents=True, exist_ok=True)
     logdir = Path(tempfile.mkdtemp(prefix="twincell-session-"))

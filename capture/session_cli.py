@@ -6,7 +6,10 @@ import argparse
 import json
 from pathlib import Path
 
-__all__ = ["add_session_parsers"]
+__all__ = ["add_session_parsers", "session_config"]
+
+# capture.perception.evaluate.FOREIGN_KINDS (a test keeps them equal), not imported: it pulls in OpenCV
+FOREIGN_NAMES = ("sphere", "box", "red-sphere", "red-box")
 
 
 def _positive(value: str) -> int:
@@ -14,6 +17,16 @@ def _positive(value: str) -> int:
     if n < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
     return n
+
+
+def _steps(value: str) -> tuple[int, int]:
+    try:
+        a, b = (int(v) for v in value.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected control steps A:B, e.g. 20:60, got {value!r}") from None
+    if not 0 <= a < b:
+        raise argparse.ArgumentTypeError(f"expected steps A:B with 0 <= A < B, got {value!r}")
+    return a, b
 
 
 def add_session_parsers(sub) -> None:
@@ -42,6 +55,14 @@ def add_session_parsers(sub) -> None:
     p.add_argument("--split-duration", type=float, help="split the log every this many seconds")
     p.add_argument("--skip-images", action="store_true",
                    help="record every topic but the camera's colour and depth (about 2 MB a frame)")
+    p.add_argument("--width", type=_positive, default=640, help="camera image width, pixels (default 640)")
+    p.add_argument("--height", type=_positive, default=480, help="camera image height, pixels (default 480)")
+    p.add_argument("--camera-hz", type=float, default=12.0, help="camera frame rate, at most 20 (default 12)")
+    p.add_argument("--max-steps", type=_positive, default=1500, help="episode limit, control steps (default 1500)")
+    p.add_argument("--foreign", choices=FOREIGN_NAMES,
+                   help="put an object no model knows into the workspace (perception halts the arm)")
+    p.add_argument("--foreign-steps", type=_steps, metavar="A:B",
+                   help="with --foreign: it is there from control step A until step B (default 20:60)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=cmd_session)
 
@@ -52,14 +73,22 @@ def add_session_parsers(sub) -> None:
     p.set_defaults(func=cmd_demo)
 
 
-def _config(args: argparse.Namespace):
+def session_config(args: argparse.Namespace):
+    """The SessionConfig of parsed ``twincell session`` arguments (``twincell datasets bless`` runs its
+    golden episodes through this, so that their manifest's commands are what ran)."""
     from capture.session import SessionConfig
+    from twincell.errors import ConfigError
 
+    if args.foreign_steps and not args.foreign:
+        raise ConfigError("--foreign-steps A:B says when the foreign object is there: it needs --foreign KIND")
+    foreign_steps = args.foreign_steps or ((20, 60) if args.foreign else (0, 0))
     return SessionConfig(task=args.task, obstacle=args.obstacle, motion=args.motion, episodes=args.episodes,
                          seed=args.seed, record=args.record, ground_truth=args.ground_truth, cell=args.cell,
                          connect=tuple(args.connect), port=args.port, planner_mode=args.planner, d_t=args.d_t, d_s=args.d_s,
                          policy=args.policy, clock=args.clock, split_size_mb=args.split_size,
-                         split_duration_s=args.split_duration, record_images=not args.skip_images)
+                         split_duration_s=args.split_duration, record_images=not args.skip_images,
+                         width=args.width, height=args.height, camera_hz=args.camera_hz, max_steps=args.max_steps,
+                         foreign=args.foreign, foreign_steps=foreign_steps)
 
 
 def _exit_code(summary: dict) -> int:
@@ -95,7 +124,7 @@ def cmd_session(args: argparse.Namespace) -> int:
 
     _catch_ctrl_c()
 
-    return _report(run_session(_config(args), progress=(lambda line: None) if args.json else print), args.json)
+    return _report(run_session(session_config(args), progress=(lambda line: None) if args.json else print), args.json)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

@@ -11,6 +11,8 @@ pose in a control loop and a million poses in a data-set pass. Conventions, fixe
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = [
@@ -108,6 +110,9 @@ def matrix_to_quat(R: np.ndarray | list | tuple) -> np.ndarray:
     every rotation, including 180 degrees where the trace formula alone breaks down.
     """
     R = _as_mat(R, 3, "R")
+    if R.size <= 36:  # up to four matrices: plain floats are faster than numpy's per-call overhead
+        flat = R.reshape(-1, 3, 3)
+        return np.stack([_matrix_to_quat_one(m) for m in flat]).reshape(R.shape[:-2] + (4,))
     m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
     tr = m00 + m11 + m22
     # 4*q_i^2 for i = w, x, y, z
@@ -127,6 +132,24 @@ def matrix_to_quat(R: np.ndarray | list | tuple) -> np.ndarray:
     )
     q = np.where(q[..., :1] < 0.0, -q, q)
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def _matrix_to_quat_one(R: np.ndarray) -> np.ndarray:
+    """``matrix_to_quat`` of one matrix in plain floats, the same operations in the same order (so the
+    same bits) at a tenth of the cost: the control loop converts a few poses per step."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
+    tr = m00 + m11 + m22
+    cand = (1.0 + tr, 1.0 + m00 - m11 - m22, 1.0 - m00 + m11 - m22, 1.0 - m00 - m11 + m22)
+    k = max(range(4), key=cand.__getitem__)  # the first of equal maxima, as np.argmax
+    s = 2.0 * math.sqrt(max(cand[k], 1e-300))
+    d21, d02, d10 = m21 - m12, m02 - m20, m10 - m01
+    s21, s02, s10 = m21 + m12, m02 + m20, m10 + m01
+    q = ((s / 4, d21 / s, d02 / s, d10 / s), (d21 / s, s / 4, s10 / s, s02 / s),
+         (d02 / s, s10 / s, s / 4, s21 / s), (d10 / s, s02 / s, s21 / s, s / 4))[k]
+    if q[0] < 0.0:
+        q = tuple(-v for v in q)
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return np.array([v / n for v in q])
 
 
 def quat_to_matrix(quat: np.ndarray | list | tuple) -> np.ndarray:

@@ -26,7 +26,8 @@ from twin.robot import FINGER_JOINTS, part_boxes, robot_urdf
 from twin.tasks import TASKS, Stage, TaskFixture, make_task, next_stage
 from twincell.errors import ConfigError, RenderingUnavailable, UnknownNameError, check_keys
 
-__all__ = ["CellConfig", "CellState", "Cell", "Frame", "CAMERA_EYE", "CAMERA_TARGET", "ensure_vulkan_icd"]
+__all__ = ["CellConfig", "CellState", "Cell", "Frame", "CAMERA_EYE", "CAMERA_TARGET", "camera_pose",
+           "ensure_vulkan_icd"]
 
 CAMERA_EYE = (0.80, -0.50, 0.50)
 CAMERA_TARGET = (0.30, 0.02, 0.14)
@@ -123,6 +124,16 @@ class Frame:
     intrinsics: np.ndarray
     camera_pose: np.ndarray
     time: float
+
+
+# OpenCV camera axes (x right, y down, z forward) from SAPIEN's (x forward, y left, z up).
+_CV_FROM_SAPIEN = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]], dtype=float)
+
+
+def camera_pose() -> np.ndarray:
+    """World-from-camera (OpenCV axes) of the cell's fixed camera mount: what ``render`` reports, bit for
+    bit, without a renderer (replay re-simulates the plant physics-only)."""
+    return pose_matrix(_look_at(CAMERA_EYE, CAMERA_TARGET)) @ np.linalg.inv(_CV_FROM_SAPIEN)
 
 
 def _look_at(eye, target) -> sapien.Pose:
@@ -435,9 +446,7 @@ class Cell:
         color = np.clip(rgba[..., :3] * 255.0 + 0.5, 0, 255).astype(np.uint8)
         depth = np.where(position[..., 3] < 1.0, -position[..., 2], 0.0).astype(np.float32)
         labels = {e.per_scene_id: e.name for e in self.scene.entities if e.name}
-        # OpenCV camera axes (x right, y down, z forward) from SAPIEN's (x forward, y left, z up).
-        cv_from_sapien = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]], dtype=float)
-        pose = pose_matrix(self.camera.entity.pose) @ np.linalg.inv(cv_from_sapien)
+        pose = pose_matrix(self.camera.entity.pose) @ np.linalg.inv(_CV_FROM_SAPIEN)
         return Frame(color=color, depth=depth, segmentation=seg[..., 1].astype(np.int32), labels=labels,
                      intrinsics=np.asarray(self.camera.get_intrinsic_matrix(), dtype=float),
                      camera_pose=pose, time=self.time)

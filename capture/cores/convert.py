@@ -118,14 +118,17 @@ def tf_poses(msg: FrameTransforms) -> dict[str, np.ndarray]:
 def transforms(poses: dict[str, np.ndarray], t: float, parent: str = "world") -> FrameTransforms:
     """One FrameTransform per named frame, from ``parent`` (the world)."""
     msg = FrameTransforms()
+    if not poses:
+        return msg
     ts = stamp(t)
-    for name, m in poses.items():
+    stacked = np.stack([np.asarray(m, float) for m in poses.values()])
+    quats = matrix_to_quat(stacked[:, :3, :3]).tolist()  # one batched call: a tf per control period
+    for name, m, (w, x, y, z) in zip(poses, stacked[:, :3, 3].tolist(), quats):
         tf = msg.transforms.add()
         tf.timestamp.CopyFrom(ts)
         tf.parent_frame_id, tf.child_frame_id = parent, name
-        tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in m[:3, 3])
-        w, x, y, z = matrix_to_quat(m[:3, :3])
-        tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = float(x), float(y), float(z), float(w)
+        tf.translation.x, tf.translation.y, tf.translation.z = m
+        tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = x, y, z, w
     return msg
 
 

@@ -19,18 +19,26 @@ from capture.cores.convert import (Output, Sequencer, calibration, color_image, 
                                    header, transforms)
 from capture.messages import EpisodeEvent, EpisodeOutcome, RobotCommand, RobotState, topic_key
 from planning import zu3
-from twin.cell import Cell, CellConfig, CellState
+from twin.cell import Cell, CellConfig, CellState, camera_pose
 from twincell.errors import ConfigError
 
-__all__ = ["PlantConfig", "PlantCore", "camera_tick", "validate_command"]
+__all__ = ["PlantConfig", "PlantCore", "camera_tick", "validate_command", "foreign_place"]
+
+FOREIGN_AWAY = (10.0, 10.0, 1.0)  # where the foreign object is while out of the cell (beyond the camera's range)
 
 
 @dataclass(frozen=True)
 class PlantConfig:
-    """``camera``: render the camera at ``camera_hz`` (640×480 by default, with D435i-like depth noise);
-    off, the plant is physics only (replay's re-simulation). The plant's ``tf`` is what a robot driver
+    """``camera``: the plant has the camera, at ``camera_hz`` (640×480 by default, with D435i-like depth
+    noise); without it (``--ground-truth`` sessions) the plant is physics only. The plant's ``tf`` is what a robot driver
     publishes (its links from the encoders, the calibrated camera); the true poses of the target and the
-    obstacle go on ``plant/truth`` only, for the twin with ``--ground-truth`` and for comparison."""
+    obstacle go on ``plant/truth`` only, for the twin with ``--ground-truth`` and for comparison.
+    ``render`` off, a camera's frames are counted but not taken: replay re-simulates a plant so, and its
+    robot states and tf come out as live (they name the frames and carry the camera's fixed pose).
+    ``foreign``: an object no model knows (a kind of ``capture.perception.evaluate.FOREIGN_KINDS``) stands
+    in the workspace, at a place drawn from the episode's seed, during control steps
+    [``foreign_steps[0]``, ``foreign_steps[1]``), and far out of the cell otherwise; the arm touching it
+    is a collision."""
 
     cell: str = "cell0"
     task: str = "pick_place"
@@ -42,15 +50,28 @@ class PlantConfig:
     width: int = 640
     height: int = 480
     depth_noise: bool = True
+    render: bool = True
+    foreign: str | None = None
+    foreign_steps: tuple[int, int] = (0, 0)
 
     def __post_init__(self) -> None:
         if not 0 < self.camera_hz <= 20:
             raise ConfigError(f"camera_hz must be in (0, 20] (the control rate caps it), got {self.camera_hz}")
         if self.max_steps < 1:
             raise ConfigError(f"max_steps must be at least 1, got {self.max_steps}")
+        if self.foreign is not None:
+            from capture.perception.evaluate import FOREIGN_KINDS
+
+            if self.foreign not in FOREIGN_KINDS:
+                raise ConfigError(f"foreign object kind must be one of {', '.join(FOREIGN_KINDS)}, "
+                                  f"got {self.foreign!r}")
+            a, b = self.foreign_steps
+            if not 0 <= a < b:
+                raise ConfigError(f"foreign_steps must be control steps A < B (A >= 0), "
+                                  f"got {tuple(self.foreign_steps)}")
 
     def cell_config(self) -> CellConfig:
-        return CellConfig(task=self.task, obstacle=self.obstacle, motion=self.motion, render=self.camera,
+        return CellConfig(task=self.task, obstacle=self.obstacle, motion=self.motion, render=self.camera and self.render,
                           width=self.width, height=self.height, exact_distance=False)
 
 
@@ -59,6 +80,17 @@ def camera_tick(step: int, camera_hz: float, control_hz: float = 20.0) -> bool:
     0, 2, 4, 5, 7, …)."""
     ratio = camera_hz / control_hz
     return step == 0 or math.floor(step * ratio + 1e-9) > math.floor((step - 1) * ratio + 1e-9)
+
+
+def foreign_place(seed: int, target_xy, goal_xy) -> np.ndarray:
+    """Where an episode's foreign object stands (x, y): drawn from the seed, 10 cm or more from the target
+    and off the camera's view of it, and clear of the arm's path (home to target, target to goal)."""
+    from capture.perception.evaluate import place_foreign
+    from planning.kinematics import tcp_pose
+
+    home = tcp_pose(zu3.HOME_Q)[:2, 3]
+    target, goal = np.asarray(target_xy, float)[:2], np.asarray(goal_xy, float)[:2]
+    return place_foreign(np.random.default_rng([int(seed), 4242]), target, keep_clear=((home, target), (target, goal)))
 
 
 def validate_command(command: RobotCommand, step: int) -> str | None:
@@ -84,6 +116,7 @@ class PlantCore:
         self._q_target = zu3.HOME_Q.copy()
         self._last = False
         self._camera_pose: np.ndarray | None = None
+        self._foreign = None  # (entity, its pose in the workspace) while an episode has one
         self.outcome = EpisodeOutcome.EPISODE_OUTCOME_UNSPECIFIED
 
     def key(self, suffix: str) -> str:
@@ -95,7 +128,7 @@ class PlantCore:
         self.state = self.cell.reset(seed)
         self._q_target, self._gripper_open = self.state.qpos.copy(), True
         self.outcome = EpisodeOutcome.EPISODE_OUTCOME_UNSPECIFIED
-        if self.config.camera:
+        if self.config.camera and self.config.render:
             from capture.perception.camera import DepthNoise, SapienCameraSource
 
             noise = DepthNoise() if self.config.depth_noise else None
@@ -105,6 +138,16 @@ class PlantCore:
                  "obstacle_motion": _jsonable(asdict(self.cell.motion)) if self.cell.motion is not None else None,
                  "target_pose": self.state.target_pose.tolist(), "goal_position": self.state.goal_position.tolist(),
                  "target_label": self.cell.task.target_label}
+        self._foreign = None
+        if self.config.foreign is not None:
+            from capture.perception.evaluate import add_foreign_object
+
+            xy = foreign_place(seed, self.state.target_pose[:2, 3], self.state.goal_position)
+            entity = add_foreign_object(self.cell, self.config.foreign, xy, collision=True)
+            self._foreign = (entity, entity.pose)
+            world["foreign"] = {"kind": self.config.foreign, "position": [float(v) for v in entity.pose.p],
+                                "steps": [int(v) for v in self.config.foreign_steps]}
+            self._place_foreign(self.state.step)
         n = self.seq.next("episode")
         event = EpisodeEvent(header=header(n, self.state.time, episode), start=True, task=self.config.task, seed=seed,
                              world_json=json.dumps(world, sort_keys=True))
@@ -120,12 +163,14 @@ class PlantCore:
             self._gripper_open = bool(command.gripper_open)
             executed = command_sequence
         self.state = s = self.cell.step(self._q_target, self._gripper_open)
-        final = s.success or s.collided or s.step >= self.config.max_steps
+        collided = s.collided or self._touches_foreign()
+        self._place_foreign(s.step)
+        final = s.success or collided or s.step >= self.config.max_steps
         out = self._observe(executed, final)
         if final:
             self.done = True
             self.outcome = (EpisodeOutcome.EPISODE_OUTCOME_SUCCESS if s.success else
-                            EpisodeOutcome.EPISODE_OUTCOME_COLLISION if s.collided else
+                            EpisodeOutcome.EPISODE_OUTCOME_COLLISION if collided else
                             EpisodeOutcome.EPISODE_OUTCOME_OVERTIME)
             out.append(self.end_event(self.outcome))
         return out
@@ -139,11 +184,38 @@ class PlantCore:
                              seed=self.cell.seed, outcome=outcome, steps=s.step, duration=s.time, last=self._last)
         return Output("episode", event, n)
 
+    def foreign_present(self, step: int) -> bool:
+        """Whether the episode's foreign object is in the workspace at control step ``step``."""
+        a, b = self.config.foreign_steps
+        return self._foreign is not None and a <= step < b
+
+    def _place_foreign(self, step: int) -> None:
+        """Put the foreign object where it is at ``step``: in the workspace, or far out of the cell."""
+        import sapien
+
+        if self._foreign is not None:
+            entity, pose = self._foreign
+            entity.set_pose(pose if self.foreign_present(step) else sapien.Pose(list(FOREIGN_AWAY)))
+
+    def _touches_foreign(self) -> bool:
+        """Whether a link of the arm touches the foreign object in the control period just run."""
+        if not self.foreign_present(self.state.step - 1):
+            return False
+        fid = self._foreign[0].per_scene_id
+        robot = {link.entity.per_scene_id for link in self.cell.robot.links}
+        for contact in self.cell.scene.get_contacts():
+            a, b = contact.bodies[0].entity.per_scene_id, contact.bodies[1].entity.per_scene_id
+            if (a == fid and b in robot) or (b == fid and a in robot):
+                if any(p.separation <= 0.0 for p in contact.points):
+                    return True
+        return False
+
     def _observe(self, executed: int | None, final: bool = False) -> list[Output]:
         s, ep, t = self.state, self.episode, self.state.time
         out = []
-        frame = self._camera.read() if self._camera is not None and camera_tick(s.step, self.config.camera_hz) else None
-        camera_seq = self.seq.counts.get("camera/color", 0) + 1 if frame is not None else 0
+        tick = self.config.camera and camera_tick(s.step, self.config.camera_hz)
+        frame = self._camera.read() if tick and self._camera is not None else None
+        camera_seq = self.seq.counts.get("camera/color", 0) + 1 if tick else 0
         n = self.seq.next("robot/state")
         inputs = [(self.key("robot/command"), executed)] if executed is not None else []
         out.append(Output("robot/state", RobotState(
@@ -157,6 +229,10 @@ class PlantCore:
             out.append(Output("camera/calibration", calibration(frame.intrinsics, w, h, t),
                               self.seq.next("camera/calibration")))
             self._camera_pose = frame.camera_pose
+        elif tick:  # counted, not taken (replay)
+            for suffix in ("camera/color", "camera/depth", "camera/calibration"):
+                self.seq.next(suffix)
+            self._camera_pose = camera_pose()
         poses = dict(self.cell.link_poses())
         if self._camera_pose is not None:
             poses["camera"] = self._camera_pose
@@ -172,9 +248,19 @@ class PlantCore:
         found = [Detection(self.cell.task.target_label, s.target_pose, 1.0, 0, "target")]
         if s.obstacle_pose is not None:
             found.append(Detection(self.config.obstacle, s.obstacle_pose, 1.0, 0, "obstacle"))
+        unknown = []
+        if self.foreign_present(s.step):
+            from capture.perception.core import UnknownObject
+            from capture.perception.evaluate import FOREIGN_KINDS
+
+            size = np.broadcast_to(np.asarray(FOREIGN_KINDS[self.config.foreign][1], float), (3,))
+            unknown.append(UnknownObject(np.asarray(self._foreign[1].p, float), 2 * size, 0, None, 0.0))
         n = self.seq.next("plant/truth")
         hdr = header(n, s.time, self.episode, [(self.key("robot/state"), robot_seq)])
-        return Output("plant/truth", detections_message(PerceptionResult(found, []), hdr, 0, ground_truth=True), n)
+        msg = detections_message(PerceptionResult(found, unknown), hdr, 0, ground_truth=True)
+        if unknown:  # what a perfect perception would say: halt
+            msg.halt, msg.halt_reason = True, f"{len(unknown)} unknown object(s) in the workspace"
+        return Output("plant/truth", msg, n)
 
 
 def _jsonable(value):

@@ -38,6 +38,8 @@ class SessionSettings:
     width: int = 640
     height: int = 480
     max_steps: int = 1500
+    foreign: str | None = None         # an unknown object (a FOREIGN_KINDS kind) in the plant's cell ...
+    foreign_steps: tuple[int, int] = (0, 0)  # ... from control step A until step B (not B)
     command_timeout: float = 30.0      # s the plant waits for a command in lockstep before it gives up
     perception_timeout: float = 30.0   # s the twin waits for a frame's detections in lockstep
     perception_lag: int = 1            # lockstep: the twin rests on the frame this many frames before the newest
@@ -53,9 +55,18 @@ class SessionSettings:
     @classmethod
     def load(cls, path: str) -> "SessionSettings":
         with open(path) as f:
-            data = json.load(f)
-        data["seeds"] = tuple(data.get("seeds", ()))
-        return cls(**data)
+            return cls.from_dict(json.load(f))
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "SessionSettings":
+        """Settings from their ``to_dict`` form (a settings file, a log's metadata)."""
+        from dataclasses import fields
+
+        unknown = sorted(set(data) - {f.name for f in fields(cls)})
+        if unknown:
+            raise ConfigError(f"unknown session settings {unknown}: written by another twincell version?")
+        return cls(**{**data, "seeds": tuple(data.get("seeds", ())),
+                      "foreign_steps": tuple(data.get("foreign_steps", (0, 0)))})
 
     def to_dict(self) -> dict:
         from dataclasses import asdict

@@ -7,9 +7,10 @@ the bus): the robot state names its camera frame, and the plant publishes one tf
 
 from __future__ import annotations
 
-from capture.cores.perception import PerceptionCore, PerceptionNodeConfig
+from capture.cores.perception import PerceptionCore
 from capture.messages import CameraCalibration, EpisodeEvent, FrameTransforms, RawImage, RobotState
 from capture.nodes.base import NodeContext
+from capture.nodes.configs import perception_config
 
 _TYPES = {"camera/color": RawImage, "camera/depth": RawImage, "camera/calibration": CameraCalibration,
           "tf": FrameTransforms, "robot/state": RobotState, "episode": EpisodeEvent}
@@ -17,7 +18,7 @@ _KEEP = 256  # how many unmatched parts of each kind are kept
 
 
 def main(ctx: NodeContext) -> None:
-    core = PerceptionCore(PerceptionNodeConfig(cell=ctx.bus.config.cell))
+    core = PerceptionCore(perception_config(ctx.settings))
     sub = ctx.bus.subscribe(*_TYPES)
     ctx.bus.announce()
     parts: dict[str, dict[int, tuple]] = {k: {} for k in _TYPES if k != "episode"}

@@ -7,20 +7,14 @@ has not arrived yet waits for it.
 
 from __future__ import annotations
 
-from capture.cores.planner import PlannerConfig, PlannerCore
+from capture.cores.planner import PlannerCore
 from capture.messages import EpisodeEvent, RobotState, TwinState
 from capture.nodes.base import NodeContext, log
-from learn.reward import RewardConfig
-
-
-def planner_config(ctx: NodeContext) -> PlannerConfig:
-    p = dict(ctx.settings.planner)
-    reward = RewardConfig(**p.pop("reward", {}))
-    return PlannerConfig(cell=ctx.bus.config.cell, task=ctx.settings.task, reward=reward, **p)
+from capture.nodes.configs import planner_config
 
 
 def main(ctx: NodeContext) -> None:
-    core = PlannerCore(planner_config(ctx))
+    core = PlannerCore(planner_config(ctx.settings))
     types = {"twin/state": TwinState, "robot/state": RobotState, "episode": EpisodeEvent}
     sub = ctx.bus.subscribe(*types)
     ctx.bus.announce()

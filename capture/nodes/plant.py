@@ -5,18 +5,17 @@ from __future__ import annotations
 
 import time
 
-from capture.cores.plant import PlantConfig, PlantCore
+from capture.cores.plant import PlantCore
 from capture.messages import EpisodeOutcome, RobotCommand
 from capture.nodes.base import NodeContext, log
+from capture.nodes.configs import plant_config
 
 EXPECTED = {"perception": {"recorder", "perception", "twin", "planner"}, "truth": {"recorder", "twin", "planner"}}
 
 
 def main(ctx: NodeContext) -> None:
     s = ctx.settings
-    core = PlantCore(PlantConfig(cell=ctx.bus.config.cell, task=s.task, obstacle=s.obstacle, motion=s.motion,
-                                 max_steps=s.max_steps, camera=s.source == "perception", camera_hz=s.camera_hz,
-                                 width=s.width, height=s.height))
+    core = PlantCore(plant_config(s))
     commands = ctx.bus.subscribe("robot/command")
     ctx.bus.announce()
     missing = ctx.bus.wait_for_nodes(EXPECTED[s.source], timeout=60.0, stop=ctx.stop)

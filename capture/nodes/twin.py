@@ -13,15 +13,15 @@ from __future__ import annotations
 
 import time
 
-from capture.cores.twin_update import TwinConfig, TwinCore
+from capture.cores.twin_update import TwinCore
 from capture.messages import Detections, EpisodeEvent, RobotState
 from capture.nodes.base import NodeContext, log
+from capture.nodes.configs import twin_config
 
 
 def main(ctx: NodeContext) -> None:
     s = ctx.settings
-    core = TwinCore(TwinConfig(cell=ctx.bus.config.cell, task=s.task, obstacle=s.obstacle, motion=s.motion,
-                               source=s.source))
+    core = TwinCore(twin_config(s))
     det_topic = core.config.detections_topic
     types = {"robot/state": RobotState, det_topic: Detections, "episode": EpisodeEvent}
     sub = ctx.bus.subscribe(*types)

@@ -15,7 +15,7 @@ from capture.perception.core import PerceptionConfig, PerceptionResult, perceive
 from capture.perception.models import MODELS
 from twincell.errors import ConfigError
 
-__all__ = ["EvalConfig", "orientation_error_deg", "robot_boxes", "add_foreign_object", "evaluate"]
+__all__ = ["EvalConfig", "orientation_error_deg", "robot_boxes", "add_foreign_object", "place_foreign", "evaluate"]
 
 
 def orientation_error_deg(r_est: np.ndarray, r_gt: np.ndarray, symmetry: int) -> float:
@@ -56,24 +56,48 @@ FOREIGN_KINDS = {  # name: (shape, size, colour): things no model knows; the red
 }
 
 
-def add_foreign_object(cell, kind: str, xy, name: str = "foreign"):
-    """Put an object no model knows into the cell, resting on the table at ``xy`` (see ``FOREIGN_KINDS``)."""
+def add_foreign_object(cell, kind: str, xy, name: str = "foreign", collision: bool = False):
+    """Put an object no model knows into the cell, resting on the table at ``xy`` (see ``FOREIGN_KINDS``):
+    a kinematic body, seen where the cell renders; ``collision`` also gives it its shape in the physics
+    (the arm can hit it)."""
     import sapien
 
     if kind not in FOREIGN_KINDS:
         raise ConfigError(f"foreign object kind must be one of {', '.join(FOREIGN_KINDS)}, got {kind!r}")
     shape, size, color = FOREIGN_KINDS[kind]
-    material = sapien.render.RenderMaterial(base_color=[*color, 1.0])
+    render = cell.config.render
+    material = sapien.render.RenderMaterial(base_color=[*color, 1.0]) if render else None
     b = cell.scene.create_actor_builder()
     if shape == "sphere":
-        b.add_sphere_visual(radius=size, material=material)
+        if render:
+            b.add_sphere_visual(radius=size, material=material)
+        if collision:
+            b.add_sphere_collision(radius=size)
         z = size
     else:
-        b.add_box_visual(half_size=list(size), material=material)
+        if render:
+            b.add_box_visual(half_size=list(size), material=material)
+        if collision:
+            b.add_box_collision(half_size=list(size))
         z = size[2]
     entity = b.build_kinematic(name=name)
     entity.set_pose(sapien.Pose([float(xy[0]), float(xy[1]), z]))
     return entity
+
+
+def place_foreign(rng: np.random.Generator, target_xy, keep_clear=(), tries: int = 200) -> np.ndarray:
+    """A place (x, y) in the workspace for a foreign object, drawn from ``rng``: 10 cm or more from the
+    target, 8 cm or more off the camera's line of sight to it, and 10 cm or more off each segment
+    ((x, y), (x, y)) in ``keep_clear`` (the arm's path); the last draw when ``tries`` draws found none."""
+    from twin.cell import CAMERA_EYE
+
+    target_xy, eye_xy = np.asarray(target_xy, float), np.asarray(CAMERA_EYE[:2], float)
+    for _ in range(tries):
+        xy = np.array([rng.uniform(0.30, 0.50), rng.uniform(-0.25, 0.25)])
+        if (np.linalg.norm(xy - target_xy) > 0.10 and _off_line(xy, eye_xy, target_xy) > 0.08
+                and all(_off_line(xy, np.asarray(a, float), np.asarray(b, float)) > 0.10 for a, b in keep_clear)):
+            break
+    return xy
 
 
 _KEEP_ALIVE: list = []
@@ -121,7 +145,7 @@ def evaluate(cfg: EvalConfig, pconfig: PerceptionConfig | None = None, min_pixel
     foreign object's recall counts the frames where it is fully visible; a known label given to it
     counts in every frame where it shows. ``fps`` times ``perceive`` alone."""
     from twin.build import pose_matrix
-    from twin.cell import CAMERA_EYE, Cell, CellConfig
+    from twin.cell import Cell, CellConfig
 
     pconfig = pconfig or PerceptionConfig(width=cfg.width, height=cfg.height)
     cell = Cell(CellConfig(task=cfg.task, obstacle=cfg.obstacle, motion=cfg.motion, render=True,
@@ -142,13 +166,7 @@ def evaluate(cfg: EvalConfig, pconfig: PerceptionConfig | None = None, min_pixel
         if i % cfg.frames_per_seed == 0:
             state = cell.reset(cfg.seed + i // cfg.frames_per_seed)
             if cfg.foreign:
-                target_xy = state.target_pose[:2, 3]
-                eye_xy = np.asarray(CAMERA_EYE[:2])
-                for _ in range(200):  # in the workspace, clear of the target and of the camera's view of it
-                    xy = np.array([rng.uniform(0.30, 0.50), rng.uniform(-0.25, 0.25)])
-                    if np.linalg.norm(xy - target_xy) > 0.10 and _off_line(xy, eye_xy, target_xy) > 0.08:
-                        break
-                foreign = add_foreign_object(cell, cfg.foreign, xy)
+                foreign = add_foreign_object(cell, cfg.foreign, place_foreign(rng, state.target_pose[:2, 3]))
         for _ in range(cfg.steps_between):
             state = cell.step(state.qpos, True)
         frame = source.read()

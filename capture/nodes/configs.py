@@ -1,0 +1,42 @@
+"""Each core's configuration from the session's settings: one mapping, used by the live nodes and by
+replay, so that a re-run builds exactly the cores that ran."""
+
+from __future__ import annotations
+
+from capture.bus import BusConfig
+from capture.cores.perception import PerceptionNodeConfig
+from capture.cores.planner import PlannerConfig
+from capture.cores.plant import PlantConfig
+from capture.cores.twin_update import TwinConfig
+from capture.nodes.base import SessionSettings
+from learn.reward import RewardConfig
+
+__all__ = ["cell_name", "plant_config", "perception_config", "twin_config", "planner_config"]
+
+
+def cell_name(settings: SessionSettings) -> str:
+    return BusConfig.from_dict(settings.bus).cell
+
+
+def plant_config(settings: SessionSettings) -> PlantConfig:
+    s = settings
+    return PlantConfig(cell=cell_name(s), task=s.task, obstacle=s.obstacle, motion=s.motion, max_steps=s.max_steps,
+                       camera=s.source == "perception", camera_hz=s.camera_hz, width=s.width, height=s.height,
+                       foreign=s.foreign, foreign_steps=tuple(s.foreign_steps))
+
+
+def perception_config(settings: SessionSettings) -> PerceptionNodeConfig:
+    return PerceptionNodeConfig(cell=cell_name(settings))
+
+
+def twin_config(settings: SessionSettings) -> TwinConfig:
+    s = settings
+    return TwinConfig(cell=cell_name(s), task=s.task, obstacle=s.obstacle, motion=s.motion, source=s.source)
+
+
+def planner_config(settings: SessionSettings, **changes) -> PlannerConfig:
+    """The planner's configuration; ``changes`` override planner fields (``d_t``, ``d_s``, ``mode``,
+    ``policy``): replay's what-if."""
+    p = {**settings.planner, **changes}
+    reward = RewardConfig(**p.pop("reward", {}))
+    return PlannerConfig(cell=cell_name(settings), task=settings.task, reward=reward, **p)

@@ -1,0 +1,180 @@
+"""``twincell explain``: the planner's decision at a moment of a log and the chain of messages behind it,
+followed through the provenance in their headers: the camera frame and the tf, the detections, the twin
+state and its D_ro, the mode, the action, the command, and the robot state that executed it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+from google.protobuf.json_format import MessageToDict
+
+from capture.messages import PlannerMode
+from replay.logged import Logged, LoggedSession
+from twincell.errors import ConfigError
+
+__all__ = ["explain", "cmd_explain"]
+
+MODES = {PlannerMode.PLANNER_MODE_GEOMETRY: "geometry", PlannerMode.PLANNER_MODE_RL: "rl",
+         PlannerMode.PLANNER_MODE_HALT: "halt", PlannerMode.PLANNER_MODE_UNSPECIFIED: "unspecified"}
+STAGES = {1: "approaching", 2: "manipulating", 3: "executing"}
+_IMAGE_FIELDS = ("width", "height", "encoding", "step", "frame_id")
+
+
+def _episode_spans(log: LoggedSession) -> list[tuple[int, float, float]]:
+    """(episode, start, end) in log cell time: the episodes one after the other, each from 0 s."""
+    last: dict[int, float] = {}
+    for m in log.ordered("planner/decision"):
+        h = m.message.header
+        last[h.episode] = max(last.get(h.episode, 0.0), h.stamp)
+    spans, offset = [], 0.0
+    for episode in sorted(set(last) | set(log.starts)):
+        end = log.ends.get(episode)
+        length = end.duration if end is not None and end.duration else last.get(episode, 0.0)
+        spans.append((episode, offset, offset + length))
+        offset += length
+    return spans
+
+
+def _find(log: LoggedSession, at: float, episode: int | None) -> Logged:
+    spans = _episode_spans(log)
+    if not spans:
+        raise ConfigError(f"{log.path}: the log holds no planner decisions to explain")
+    if episode is not None:
+        match = [s for s in spans if s[0] == episode]
+        if not match:
+            raise ConfigError(f"{log.path}: no episode {episode}; the log has episodes {[s[0] for s in spans]}")
+        ep, t = episode, at
+    else:
+        total = spans[-1][2]
+        if not 0 <= at <= total:
+            raise ConfigError(f"--at {at}: the log covers 0 to {total:.2f} s of cell time")
+        ep, begin, _ = next((s for s in spans if s[1] <= at < s[2]), spans[-1])
+        t = at - begin
+    decisions = [m for m in log.ordered("planner/decision") if m.message.header.episode == ep]
+    before = [m for m in decisions if m.message.header.stamp <= t + 1e-9]
+    if not before:
+        raise ConfigError(f"episode {ep} has no decision by {t:.2f} s of its cell time (its first is at "
+                          f"{decisions[0].message.header.stamp:.2f} s)" if decisions else f"episode {ep} has no decisions")
+    return before[-1]
+
+
+def _node(log: LoggedSession, suffix: str, logged: Logged | None, sequence: int) -> dict:
+    if logged is None:
+        return {"topic": log.key(suffix), "sequence": sequence, "missing": True}
+    msg = logged.message
+    if suffix in ("camera/color", "camera/depth"):
+        fields = {k: getattr(msg, k) for k in _IMAGE_FIELDS}
+    else:
+        fields = MessageToDict(msg, preserving_proto_field_name=True, always_print_fields_with_no_presence=True)
+        fields.pop("header", None)
+    return {"topic": logged.raw.topic, "sequence": int(sequence), "log_seconds": round(log.since_start(logged), 3),
+            "message": fields}
+
+
+# A robot state's inputs are the previous step's command: the chain of this decision stops there.
+_LEAVES = ("robot/state", "plant/truth")
+
+
+def _inputs_tree(log: LoggedSession, suffix: str, sequence: int, depth: int = 0) -> dict:
+    logged = log.get(suffix, sequence)
+    node = _node(log, suffix, logged, sequence)
+    if logged is not None and suffix not in _LEAVES and depth < 4 and hasattr(logged.message, "header"):
+        node["inputs"] = [_inputs_tree(log, k, s, depth + 1) for k, s in log.inputs(logged.message).items()]
+    return node
+
+
+def explain(path: str, at: float, episode: int | None = None) -> dict:
+    """The decision in force at cell time ``at`` and the messages it rests on and led to."""
+    log = LoggedSession(path, images=True)
+    decision = _find(log, at, episode)
+    d = decision.message
+    chain = _inputs_tree(log, "planner/decision", decision.raw.sequence)
+    n = decision.raw.sequence
+    command = next((c for c in log.ordered("robot/command") if log.inputs(c.message).get("planner/decision") == n), None)
+    executed = None
+    if command is not None:
+        executed = next((s for s in log.ordered("robot/state")
+                         if log.inputs(s.message).get("robot/command") == command.raw.sequence), None)
+    twin_seq = log.inputs(d).get("twin/state")
+    twin = log.get("twin/state", twin_seq) if twin_seq else None
+    return {
+        "log": str(path), "episode": int(d.header.episode), "cell_time": round(d.header.stamp, 3), "step": int(d.step),
+        "mode": MODES.get(d.mode, str(d.mode)), "stage": STAGES.get(d.stage, str(d.stage)),
+        "d_ro": float(d.d_ro), "d_t": float(d.d_t), "halt_reason": d.halt_reason,
+        "why": _why(d, twin.message if twin is not None else None),
+        "decision": chain,
+        "command": _node(log, "robot/command", command, command.raw.sequence) if command else None,
+        "executed_in": _node(log, "robot/state", executed, executed.raw.sequence) if executed else None,
+    }
+
+
+def _why(d, twin) -> str:
+    if d.mode == PlannerMode.PLANNER_MODE_HALT:
+        return f"halted: {d.halt_reason}"
+    if d.mode == PlannerMode.PLANNER_MODE_RL:
+        return f"D_ro {d.d_ro:.3f} m ≤ D_T {d.d_t:.3f} m: the policy acts"
+    seen = "" if twin is None or twin.obstacle_seen or np.isfinite(twin.d_ro) else " (no obstacle seen yet)"
+    return f"D_ro {d.d_ro:.3f} m > D_T {d.d_t:.3f} m{seen}: a straight Cartesian step ({d.phase or 'move'})"
+
+
+def cmd_explain(args: argparse.Namespace) -> int:
+    report = explain(args.log, args.at, args.episode)
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    print(f"episode {report['episode']}, cell time {report['cell_time']:.2f} s, step {report['step']}: "
+          f"mode {report['mode']}, stage {report['stage']} — {report['why']}")
+    _print_tree(report["decision"], 1)
+    if report["command"]:
+        c = report["command"]
+        m = c["message"]
+        print(f"  → {_label(c)}: joints {_fmt(m.get('joint_targets', []))}, gripper "
+              f"{'open' if m.get('gripper_open') else 'closed'}{', HOLD' if m.get('hold') else ''}")
+    if report["executed_in"]:
+        e = report["executed_in"]
+        print(f"    → executed: {_label(e)}, step {e['message'].get('step', 0)}, joints "
+              f"{_fmt(e['message'].get('joint_positions', []))}")
+    return 0
+
+
+def _label(node: dict) -> str:
+    return f"{node['topic'].split('/', 2)[2]} #{node['sequence']}"
+
+
+def _print_tree(node: dict, depth: int) -> None:
+    pad = "  " * depth + ("← " if depth > 1 else "")
+    if node.get("missing"):
+        print(f"{pad}{_label(node)}: not in the log")
+        return
+    print(f"{pad}{_label(node)}: {_summary(node['topic'].split('/', 2)[2], node['message'])}")
+    for child in node.get("inputs", []):
+        _print_tree(child, depth + 1)
+
+
+def _summary(suffix: str, m: dict) -> str:
+    if suffix == "planner/decision":
+        extra = f", action {_fmt(m.get('action', []))}" if m.get("action") else f", phase {m.get('phase', '')}"
+        return f"{m.get('mode', '')}, D_ro {m.get('d_ro', 0):.3f} m, D_T {m.get('d_t', 0):.3f} m, reward {m.get('reward', 0):.3f}{extra}"
+    if suffix == "twin/state":
+        return (f"D_ro {m.get('d_ro', 0):.3f} m, D_gt {m.get('d_gt', 0):.3f} m, stage {m.get('stage', 0)}, "
+                f"target {'seen' if m.get('target_seen') else 'not seen'}, obstacle "
+                f"{'seen' if m.get('obstacle_seen') else 'not seen'}, perception age {m.get('perception_age', 0):.2f} s")
+    if suffix in ("perception/detections", "plant/truth"):
+        found = ", ".join(f"{d.get('label')} ({d.get('score', 0):.2f}) at {_fmt(d.get('pose', {}).get('m', [0] * 16)[3::4][:3])}"
+                          for d in m.get("detections", []))
+        unknown = f"; {len(m['unknown'])} unknown" if m.get("unknown") else ""
+        return f"frame {m.get('camera_sequence', 0)}: {found or 'nothing'}{unknown}{'; HALT' if m.get('halt') else ''}"
+    if suffix == "robot/state":
+        return f"step {m.get('step', 0)}, joints {_fmt(m.get('joint_positions', []))}, gripper {m.get('gripper_width', 0):.3f} m"
+    if suffix in ("camera/color", "camera/depth"):
+        return f"{m.get('width')}x{m.get('height')} {m.get('encoding')}"
+    if suffix == "tf":
+        return f"{len(m.get('transforms', []))} frames"
+    return ", ".join(f"{k}={v}" for k, v in list(m.items())[:4])
+
+
+def _fmt(values) -> str:
+    return "[" + ", ".join(f"{float(v):.3f}" for v in values) + "]"

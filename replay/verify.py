@@ -1,0 +1,496 @@
+"""``twincell verify``: re-run the cores of a session on its log and compare every output byte for byte.
+
+Each core is fed exactly the inputs its logged outputs name in their headers (perception: the frame's
+colour, depth, calibration and tf; the twin: the robot state and the detections; the planner: the twin
+state and the robot state), in the order its topic's sequence numbers say. The plant is re-simulated,
+physics only, from each episode's seed and the commands its logged robot states say it executed; its
+episode events (with the world), robot states, tf and true poses must come out the same. Outputs are
+serialized as the bus does (deterministic protobuf) and compared with the logged bytes; a difference
+is reported with the fields that differ and by how much.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+
+from capture.cores.convert import Output
+from capture.messages import EpisodeOutcome, Message
+from replay.changes import parse_changes
+from replay.logged import Logged, LoggedSession, MalformedMessage
+from twincell.errors import ConfigError
+
+__all__ = ["CORES", "FieldDiff", "Divergence", "VerifyReport", "verify", "field_diffs", "cmd_verify"]
+
+CORES = ("perception", "twin", "planner", "plant")
+_NOT_RESIMULATED = {"camera/color", "camera/depth", "camera/calibration"}  # the plant's re-run renders nothing
+
+
+@dataclass(frozen=True)
+class FieldDiff:
+    field: str
+    logged: Any
+    replayed: Any
+    delta: float | None = None  # |replayed - logged| for numbers
+
+    def __str__(self) -> str:
+        d = f" (Δ {self.delta:.3g})" if self.delta is not None else ""
+        return f"{self.field}: {_short(self.logged)} → {_short(self.replayed)}{d}"
+
+
+@dataclass(frozen=True)
+class Divergence:
+    """Where a re-run first differs from the log. ``kind``: differs (both have the message), missing
+    (the re-run produced a message the log lacks), unproduced (the log has one the re-run did not make)."""
+
+    core: str
+    topic: str
+    sequence: int
+    episode: int
+    stamp: float          # s of cell time in the message's header
+    log_seconds: float    # s into the log (its receipt)
+    kind: str
+    fields: tuple[FieldDiff, ...] = ()
+    position: int = field(default=0, compare=False)
+
+    def to_dict(self) -> dict:
+        out = dataclasses.asdict(self)
+        out.pop("position")
+        out["fields"] = [{k: _jsonable(v) for k, v in dataclasses.asdict(f).items()} for f in self.fields]
+        return out
+
+    def __str__(self) -> str:
+        where = (f"{self.topic} #{self.sequence} (episode {self.episode}, cell time {self.stamp:.2f} s, "
+                 f"{self.log_seconds:.2f} s into the log)")
+        if self.kind == "missing":
+            return f"{where}: the {self.core} re-run produced it, the log does not have it"
+        if self.kind == "unproduced":
+            return f"{where}: logged, but the {self.core} re-run did not produce it (or its inputs are not in the log)"
+        if self.kind == "malformed":
+            return f"{self.topic} #{self.sequence} ({self.log_seconds:.2f} s into the log): the payload does not parse"
+        if not self.fields:
+            return f"{where}: same values, different bytes"
+        return f"{where}: " + "; ".join(str(f) for f in self.fields)
+
+
+@dataclass
+class CoreResult:
+    checked: int = 0
+    divergent: int = 0
+    first: Divergence | None = None
+    skipped: str | None = None
+
+    def to_dict(self) -> dict:
+        return {"checked": self.checked, "divergent": self.divergent, "skipped": self.skipped,
+                "first_divergence": self.first.to_dict() if self.first else None}
+
+
+@dataclass
+class VerifyReport:
+    log: str
+    cores: dict[str, CoreResult]
+    seconds: float
+    log_seconds: float  # s of cell time the log covers
+    warnings: list[str] = field(default_factory=list)
+    damaged: bool = False
+
+    @property
+    def messages_checked(self) -> int:
+        return sum(c.checked for c in self.cores.values())
+
+    @property
+    def first_divergence(self) -> Divergence | None:
+        firsts = [c.first for c in self.cores.values() if c.first is not None]
+        return min(firsts, key=lambda d: d.position) if firsts else None
+
+    @property
+    def identical(self) -> bool:
+        return self.first_divergence is None and self.messages_checked > 0 and not self.damaged
+
+    def to_dict(self) -> dict:
+        first = self.first_divergence
+        return {"identical": self.identical, "messages_checked": self.messages_checked,
+                "first_divergence": first.to_dict() if first else None, "seconds": round(self.seconds, 3),
+                "log_seconds": round(self.log_seconds, 3),
+                "speed": round(self.log_seconds / self.seconds, 1) if self.seconds > 0 else None,
+                "cores": {k: v.to_dict() for k, v in self.cores.items()}, "log": self.log,
+                "damaged": self.damaged, "warnings": self.warnings}
+
+
+# -- comparing ---------------------------------------------------------------------------------
+def field_diffs(logged: Message, replayed: Message, prefix: str = "", limit: int = 8) -> list[FieldDiff]:
+    """The fields in which two messages of one type differ, depth first, at most ``limit``: a repeated
+    field reports its first differing element and its length."""
+    out: list[FieldDiff] = []
+    for fd in replayed.DESCRIPTOR.fields:
+        if len(out) >= limit:
+            break
+        a, b, name = getattr(logged, fd.name), getattr(replayed, fd.name), prefix + fd.name
+        if a == b:
+            continue
+        if fd.message_type is not None and fd.message_type.GetOptions().map_entry:
+            da, db = dict(a), dict(b)
+            for k in sorted(set(da) | set(db), key=str):
+                if da.get(k) != db.get(k):
+                    out.append(_scalar(f"{name}[{k!r}]", da.get(k), db.get(k)))
+        elif fd.is_repeated:
+            if len(a) != len(b):
+                out.append(FieldDiff(f"len({name})", len(a), len(b), float(abs(len(a) - len(b)))))
+            for i, (x, y) in enumerate(zip(a, b)):
+                if x != y:
+                    if fd.message_type is not None:
+                        out.extend(field_diffs(x, y, f"{name}[{i}].", limit - len(out)))
+                    else:
+                        out.append(_scalar(f"{name}[{i}]", x, y))
+                    break
+        elif fd.message_type is not None:
+            out.extend(field_diffs(a, b, name + ".", limit - len(out)))
+        else:
+            out.append(_scalar(name, a, b))
+    return out[:limit]
+
+
+def _scalar(name: str, a, b) -> FieldDiff:
+    numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (a, b))
+    delta = abs(float(b) - float(a)) if numeric else None
+    return FieldDiff(name, a, b, delta)
+
+
+class _Checker:
+    """Compares one core's outputs with the log and keeps its count and first divergence."""
+
+    def __init__(self, name: str, log: LoggedSession, skip: frozenset[str] = frozenset()) -> None:
+        self.name, self.log, self.skip = name, log, skip
+        self.result = CoreResult()
+        self.produced: dict[str, set[int]] = {}
+
+    def check(self, outputs: list[Output], trigger: Logged) -> None:
+        for out in outputs:
+            if out.suffix in self.skip:
+                continue
+            self.produced.setdefault(out.suffix, set()).add(out.sequence)
+            self.result.checked += 1
+            logged = self.log.get(out.suffix, out.sequence)
+            payload = out.message.SerializeToString(deterministic=True)
+            if logged is not None and logged.raw.data == payload:
+                continue
+            if logged is None:
+                self._diverged(out.suffix, out.sequence, out.message, trigger, "missing", ())
+            else:
+                self._diverged(out.suffix, out.sequence, out.message, logged, "differs",
+                               tuple(field_diffs(logged.message, out.message)))
+
+    def guard(self, step: Callable[[Logged], Any], logged: Logged) -> Any:
+        """``step(logged)``, with a logged payload that does not parse counted as a divergence there."""
+        try:
+            return step(logged)
+        except MalformedMessage as exc:
+            bad = exc.logged
+            self.result.divergent += 1
+            if self.result.first is None or bad.position < self.result.first.position:
+                self.result.first = Divergence(self.name, bad.raw.topic, bad.raw.sequence, -1, 0.0,
+                                               self.log.since_start(bad), "malformed", (), bad.position)
+            return None
+
+    def unproduced(self, suffix: str, message: Message, logged: Logged) -> None:
+        """A logged output whose logged inputs are not all in the log: it cannot be re-run."""
+        self._diverged(suffix, logged.raw.sequence, message, logged, "unproduced", ())
+
+    def finish(self, topics: tuple[str, ...], until: dict[str, int] | None = None) -> None:
+        """Logged messages of ``topics`` that the re-run never produced (up to the sequence ``until``
+        names per topic: a log may end before a core's last outputs were recorded)."""
+        for suffix in topics:
+            made = self.produced.get(suffix, set())
+            for logged in self.log.ordered(suffix):
+                if logged.raw.sequence not in made and (until is None or logged.raw.sequence <= until.get(suffix, 0)):
+                    self.guard(lambda x: self.unproduced(suffix, x.message, x), logged)
+                    break
+
+    def _diverged(self, suffix: str, sequence: int, message: Message, at: Logged, kind: str, fields) -> None:
+        self.result.divergent += 1
+        if self.result.first is None or at.position < self.result.first.position:
+            header = getattr(message, "header", None)
+            episode = int(header.episode) if header is not None and hasattr(header, "episode") else 0
+            stamp = float(header.stamp) if header is not None and hasattr(header, "stamp") else _foxglove_stamp(message)
+            self.result.first = Divergence(self.name, self.log.key(suffix), int(sequence), episode, stamp,
+                                           self.log.since_start(at), kind, fields, at.position)
+
+
+def _foxglove_stamp(message: Message) -> float:
+    ts = getattr(message, "timestamp", None)
+    return ts.seconds + ts.nanos * 1e-9 if ts is not None else 0.0
+
+
+# -- the cores -------------------------------------------------------------------------------------
+def _rerun_perception(log: LoggedSession, checker: _Checker, tick: Callable[[], None]) -> None:
+    from capture.cores.perception import PerceptionCore
+    from capture.nodes.configs import perception_config
+
+    core = PerceptionCore(perception_config(log.settings))
+
+    def step(logged: Logged) -> None:
+        msg, refs = logged.message, log.inputs(logged.message)
+        parts = [log.get(k, refs.get(k, 0)) for k in ("camera/color", "camera/depth", "camera/calibration", "tf")]
+        if None in parts:
+            checker.unproduced("perception/detections", msg, logged)
+            return
+        episode = msg.header.episode
+        if episode != core.episode:
+            core.start_episode(episode)
+        checker.check(core.process(episode, *((p.message, p.raw.sequence) for p in parts)), logged)
+
+    for logged in log.ordered("perception/detections"):
+        tick()
+        checker.guard(step, logged)
+    checker.finish(("perception/detections", "perception/poses", "safety"),
+                   until={k: max(checker.produced.get(k, {0})) for k in ("perception/poses", "safety")})
+
+
+def _rerun_twin(log: LoggedSession, checker: _Checker, tick: Callable[[], None]) -> None:
+    from capture.cores.twin_update import TwinCore
+    from capture.nodes.configs import twin_config
+
+    core = TwinCore(twin_config(log.settings))
+    detections = core.config.detections_topic
+
+    def step(logged: Logged) -> None:
+        msg, refs = logged.message, log.inputs(logged.message)
+        robot = log.get("robot/state", refs.get("robot/state", 0))
+        det = log.get(detections, refs[detections]) if detections in refs else None
+        if robot is None or (detections in refs and det is None):
+            checker.unproduced("twin/state", msg, logged)
+            return
+        episode = msg.header.episode
+        if episode not in log.starts:  # lost with a damaged chunk: the core cannot be set up for it
+            checker.unproduced("twin/state", msg, logged)
+            return
+        if episode != core.episode:
+            core.start_episode(log.starts[episode], episode)
+        checker.check(core.update((robot.message, robot.raw.sequence),
+                                  (det.message, det.raw.sequence) if det is not None else None), logged)
+
+    for logged in log.ordered("twin/state"):
+        tick()
+        checker.guard(step, logged)
+    checker.finish(("twin/state", "twin/scene"), until={"twin/scene": max(checker.produced.get("twin/scene", {0}))})
+
+
+def _rerun_planner(log: LoggedSession, checker: _Checker, tick: Callable[[], None], changes: dict) -> None:
+    from capture.cores.planner import PlannerCore
+    from capture.nodes.configs import planner_config
+
+    core = PlannerCore(planner_config(log.settings, **changes))
+
+    def step(logged: Logged) -> None:
+        msg, refs = logged.message, log.inputs(logged.message)
+        twin, robot = log.get("twin/state", refs.get("twin/state", 0)), log.get("robot/state", refs.get("robot/state", 0))
+        if twin is None or robot is None:
+            checker.unproduced("planner/decision", msg, logged)
+            return
+        episode = msg.header.episode
+        if episode not in log.starts:
+            checker.unproduced("planner/decision", msg, logged)
+            return
+        if episode != core.episode:
+            core.start_episode(log.starts[episode], episode)
+        checker.check(core.decide((twin.message, twin.raw.sequence), (robot.message, robot.raw.sequence)), logged)
+
+    for logged in log.ordered("planner/decision"):
+        tick()
+        checker.guard(step, logged)
+    checker.finish(("planner/decision", "robot/command"))
+
+
+def _rerun_plant(log: LoggedSession, checker: _Checker, tick: Callable[[], None]) -> None:
+    from capture.cores.plant import PlantCore
+    from capture.nodes.configs import plant_config
+
+    core = PlantCore(dataclasses.replace(plant_config(log.settings), render=False))
+    states: dict[int, list[Logged]] = {}
+    for logged in log.ordered("robot/state"):
+        checker.guard(lambda x: states.setdefault(x.message.header.episode, []).append(x), logged)
+    last_episode = len(log.settings.seeds) - 1
+
+    def step(logged: Logged) -> bool:
+        refs = log.inputs(logged.message)
+        command = log.get("robot/command", refs["robot/command"]) if "robot/command" in refs else None
+        if "robot/command" in refs and command is None:  # it executed a command the log lacks
+            checker.unproduced("robot/state", logged.message, logged)
+            return False
+        checker.check(core.step(command.message if command else None, command.raw.sequence if command else 0), logged)
+        return True
+
+    for episode in sorted(log.starts):
+        start = log.starts[episode]
+        logged_states = states.get(episode, [])
+        trigger = logged_states[0] if logged_states else log.get("episode", start.header.sequence)
+        checker.check(core.start_episode(episode, int(start.seed), last=episode == last_episode), trigger)
+        for logged in logged_states[1:]:
+            tick()
+            if core.done or not checker.guard(step, logged):
+                break
+        end = log.ends.get(episode)
+        if not core.done and end is not None and end.outcome == EpisodeOutcome.EPISODE_OUTCOME_ABORTED:
+            checker.check([core.end_event(end.outcome)], log.get("episode", end.header.sequence))
+    checker.finish(("robot/state", "tf", "plant/truth", "episode"),
+                   until={k: max(checker.produced.get(k, {0})) for k in ("robot/state", "tf", "plant/truth", "episode")})
+
+
+# -- the verb ---------------------------------------------------------------------------------------
+def _rerun(name: str, log: LoggedSession, changes: dict, tick: Callable[[], None]) -> CoreResult:
+    checker = _Checker(name, log, _NOT_RESIMULATED if name == "plant" else frozenset())
+    if name == "perception":
+        _rerun_perception(log, checker, tick)
+    elif name == "twin":
+        _rerun_twin(log, checker, tick)
+    elif name == "planner":
+        _rerun_planner(log, checker, tick, changes)
+    else:
+        _rerun_plant(log, checker, tick)
+    return checker.result
+
+
+_FORKED: dict = {}  # what forked workers inherit: the loaded log and the progress counter
+
+
+def _worker(name: str) -> CoreResult:
+    log, changes, counter = _FORKED["log"], _FORKED["changes"], _FORKED["counter"]
+    pending = 0
+
+    def tick() -> None:
+        nonlocal pending
+        pending += 1
+        if pending == 25:
+            with counter.get_lock():
+                counter.value += pending
+            pending = 0
+
+    result = _rerun(name, log, changes, tick)
+    with counter.get_lock():
+        counter.value += pending
+    return result
+
+
+def _rerun_parallel(names: list[str], log: LoggedSession, changes: dict, workers: int, bar) -> dict[str, CoreResult]:
+    """Each core in a process of its own: they depend only on the log, never on each other. Forked, so
+    that the loaded log is shared, not sent."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, wait
+
+    ctx = mp.get_context("fork")
+    counter = ctx.Value("l", 0)
+    _FORKED.update(log=log, changes=changes, counter=counter)
+    try:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            futures = {pool.submit(_worker, name): name for name in names}
+            done_count = 0
+            while True:
+                done, pending = wait(futures, timeout=0.1)
+                bar.update(counter.value - done_count)
+                done_count = counter.value
+                if not pending:
+                    break
+            return {futures[f]: f.result() for f in futures}
+    finally:
+        _FORKED.clear()
+
+
+def verify(path: str, cores: tuple[str, ...] = CORES, changes: dict | None = None, progress: bool = False,
+           log: LoggedSession | None = None, workers: int | None = None) -> VerifyReport:
+    """Re-run ``cores`` on the log at ``path`` (``changes``: planner fields to alter, for a test that
+    must see a divergence), each in a process of its own up to ``workers`` (default: the CPUs; 1: all
+    in this process). Perception is skipped, with a reason, when the log holds no images."""
+    unknown = [c for c in cores if c not in CORES]
+    if unknown:
+        raise ConfigError(f"unknown cores {unknown}; verify re-runs {', '.join(CORES)}")
+    began = time.perf_counter()
+    log = log or LoggedSession(path, images="perception" in cores)
+    results: dict[str, CoreResult] = {}
+    work = {"perception": len(log.topics.get("perception/detections", {})), "twin": len(log.topics.get("twin/state", {})),
+            "planner": len(log.topics.get("planner/decision", {})), "plant": len(log.topics.get("robot/state", {}))}
+    run = []
+    for name in cores:
+        if name == "perception" and not log.images:
+            results[name] = CoreResult(skipped="the log has no camera images (recorded with --skip-images or --ground-truth)")
+        elif not work[name]:
+            results[name] = CoreResult(skipped=f"the log has no {name} outputs")
+        else:
+            run.append(name)
+    bar = _progress(sum(work[c] for c in run), progress)
+    workers = min(len(run), os.cpu_count() or 1) if workers is None else max(1, min(workers, len(run)))
+    if workers <= 1:
+        for name in run:
+            results[name] = _rerun(name, log, changes or {}, bar.update)
+    else:
+        results.update(_rerun_parallel(run, log, changes or {}, workers, bar))
+    bar.close()
+    results = {name: results[name] for name in cores}
+    return VerifyReport(str(path), results, time.perf_counter() - began, log.cell_seconds, log.warnings(),
+                        bool(log.damage))
+
+
+class _NoBar:
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress(total: int, show: bool):
+    if not show:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="msg", desc="verify", leave=False)
+
+
+def cmd_verify(args: argparse.Namespace) -> int:
+    cores = tuple(c.strip() for c in args.cores.split(",") if c.strip())
+    report = verify(args.log, cores, parse_changes(args.set), progress=not args.json)
+    for warning in report.warnings:
+        print(f"twincell verify: {warning}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(report.to_dict()))
+    else:
+        print(_summary(report))
+    return 0 if report.identical else 1
+
+
+def _summary(report: VerifyReport) -> str:
+    lines = []
+    for name, c in report.cores.items():
+        state = f"skipped: {c.skipped}" if c.skipped else ("identical" if not c.divergent else f"{c.divergent} differ")
+        lines.append(f"  {name:<11}{c.checked:>7} messages  {state}")
+    speed = f", {report.log_seconds / report.seconds:.1f}× real time" if report.seconds > 0 and report.log_seconds else ""
+    first = report.first_divergence
+    head = (f"identical: {report.messages_checked} messages re-run in {report.seconds:.1f} s{speed}" if report.identical
+            else f"DIVERGED at {first}" if first
+            else "damaged: what could be read is identical, the rest was not verified" if report.damaged
+            else "nothing to verify: the log holds no core outputs")
+    return "\n".join([f"{report.log}: {head}", *lines])
+
+
+def _short(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    text = str(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _jsonable(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)
+    if isinstance(v, (bool, int, float, str)) or v is None:
+        return v
+    return str(v)
+

@@ -1,0 +1,76 @@
+"""``twincell whatif``: each logged episode's world again, under other planner parameters or another
+policy, with the outcomes side by side with the logged ones.
+
+The episodes run in ``replay.loop``: the session's own cores, lockstep, in this process. The world is
+the logged one (the plant rebuilds it from the episode's seed and checks it against the logged world
+description); only the planner changes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from capture.session import OUTCOME_NAMES
+from replay.changes import parse_changes
+from replay.logged import LoggedSession
+
+__all__ = ["whatif", "cmd_whatif"]
+
+
+def whatif(path: str, changes: dict, progress: bool = False) -> dict:
+    """Logged and re-run outcomes of every episode of the log at ``path`` with planner ``changes``."""
+    from replay.loop import Loop
+
+    log = LoggedSession(path, images=False)
+    loop = Loop(log.settings, changes)
+    rows = []
+    episodes = sorted(log.starts)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(episodes), unit="episode", desc="whatif", leave=False)
+    for episode in episodes:
+        start, end = log.starts[episode], log.ends.get(episode)
+        worlds = []
+        run = loop.run(episode, int(start.seed), last=episode == episodes[-1],
+                       on_output=lambda o: worlds.append(o.message.world_json)
+                       if o.suffix == "episode" and o.message.start else None)
+        if worlds and json.loads(worlds[0]) != json.loads(start.world_json or "{}"):
+            raise RuntimeError(f"episode {episode}: the re-built world differs from the logged one; this twincell "
+                               f"lays cells out differently from the one that recorded {path}")
+        rows.append({
+            "episode": episode, "seed": int(start.seed),
+            "logged": {"outcome": OUTCOME_NAMES.get(end.outcome, "unknown") if end else "unfinished",
+                       "steps": int(end.steps) if end else None},
+            "whatif": {"outcome": OUTCOME_NAMES.get(run.outcome, "unknown"), "steps": run.steps,
+                       "min_d_ro": round(run.min_d_ro, 4), "rl_steps": run.rl_steps, "halted_steps": run.halted_steps},
+        })
+        if bar is not None:
+            bar.update()
+    if bar is not None:
+        bar.close()
+    planner = dict(log.settings.planner)
+    return {"log": str(path), "logged_planner": planner, "changes": changes, "episodes": rows,
+            "changed": sum(r["logged"]["outcome"] != r["whatif"]["outcome"] for r in rows)}
+
+
+def cmd_whatif(args: argparse.Namespace) -> int:
+    changes = parse_changes(args.set)
+    if args.policy:
+        changes["policy"] = args.policy
+    report = whatif(args.log, changes, progress=not args.json)
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    was = ", ".join(f"{k}={v}" for k, v in sorted(report["logged_planner"].items()) if k != "reward") or "defaults"
+    now = ", ".join(f"{k}={v}" for k, v in sorted(changes.items())) or "no change"
+    print(f"{args.log}: logged with {was}; what if {now}")
+    print(f"{'episode':>7}{'seed':>12}   {'logged':<18}{'what if':<18}{'min D_ro':>9}{'RL steps':>9}")
+    for r in report["episodes"]:
+        lg, wi = r["logged"], r["whatif"]
+        print(f"{r['episode']:>7}{r['seed']:>12}   {lg['outcome'] + ' @' + str(lg['steps']):<18}"
+              f"{wi['outcome'] + ' @' + str(wi['steps']):<18}{wi['min_d_ro']:>9.3f}{wi['rl_steps']:>9}")
+    print(f"{report['changed']} of {len(report['episodes'])} outcomes changed")
+    return 0
