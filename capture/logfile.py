@@ -709,8 +709,13 @@ class LogReader:
     def _records(self, chunks: bool) -> Iterator[tuple[int, _Record]]:
         if self.strict:
             return _scan(self.path, chunks=chunks, on_damage=None)
-        self.damage = []
-        return _scan(self.path, chunks=chunks, on_damage=self.damage.append)
+        return _scan(self.path, chunks=chunks, on_damage=self._note_damage)
+
+    def _note_damage(self, damage: Damage) -> None:
+        """Damage found by any read so far, each place once (a metadata read does not open the chunks:
+        it must not forget what a message read found)."""
+        if all((d.offset, d.reason) != (damage.offset, damage.reason) for d in self.damage):
+            self.damage.append(damage)
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[LogMessage]:
         """Messages in file order (= receive order for a recorder's log), optionally of some topics."""

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 import numpy as np
 from google.protobuf.json_format import MessageToDict
@@ -101,7 +102,7 @@ def explain(path: str, at: float, episode: int | None = None) -> dict:
     twin_seq = log.inputs(d).get("twin/state")
     twin = log.get("twin/state", twin_seq) if twin_seq else None
     return {
-        "log": str(path), "episode": int(d.header.episode), "cell_time": round(d.header.stamp, 3), "step": int(d.step),
+        "log": str(path), "warnings": log.warnings(), "episode": int(d.header.episode), "cell_time": round(d.header.stamp, 3), "step": int(d.step),
         "mode": MODES.get(d.mode, str(d.mode)), "stage": STAGES.get(d.stage, str(d.stage)),
         "d_ro": float(d.d_ro), "d_t": float(d.d_t), "halt_reason": d.halt_reason,
         "why": _why(d, twin.message if twin is not None else None),
@@ -122,6 +123,8 @@ def _why(d, twin) -> str:
 
 def cmd_explain(args: argparse.Namespace) -> int:
     report = explain(args.log, args.at, args.episode)
+    for warning in report.pop("warnings"):
+        print(f"twincell explain: {warning}", file=sys.stderr)
     if args.json:
         print(json.dumps(report))
         return 0
@@ -157,18 +160,18 @@ def _print_tree(node: dict, depth: int) -> None:
 def _summary(suffix: str, m: dict) -> str:
     if suffix == "planner/decision":
         extra = f", action {_fmt(m.get('action', []))}" if m.get("action") else f", phase {m.get('phase', '')}"
-        return f"{m.get('mode', '')}, D_ro {m.get('d_ro', 0):.3f} m, D_T {m.get('d_t', 0):.3f} m, reward {m.get('reward', 0):.3f}{extra}"
+        return f"{m.get('mode', '')}, D_ro {float(m.get('d_ro', 0)):.3f} m, D_T {float(m.get('d_t', 0)):.3f} m, reward {float(m.get('reward', 0)):.3f}{extra}"
     if suffix == "twin/state":
-        return (f"D_ro {m.get('d_ro', 0):.3f} m, D_gt {m.get('d_gt', 0):.3f} m, stage {m.get('stage', 0)}, "
+        return (f"D_ro {float(m.get('d_ro', 0)):.3f} m, D_gt {float(m.get('d_gt', 0)):.3f} m, stage {m.get('stage', 0)}, "
                 f"target {'seen' if m.get('target_seen') else 'not seen'}, obstacle "
-                f"{'seen' if m.get('obstacle_seen') else 'not seen'}, perception age {m.get('perception_age', 0):.2f} s")
+                f"{'seen' if m.get('obstacle_seen') else 'not seen'}, perception age {float(m.get('perception_age', 0)):.2f} s")
     if suffix in ("perception/detections", "plant/truth"):
-        found = ", ".join(f"{d.get('label')} ({d.get('score', 0):.2f}) at {_fmt(d.get('pose', {}).get('m', [0] * 16)[3::4][:3])}"
+        found = ", ".join(f"{d.get('label')} ({float(d.get('score', 0)):.2f}) at {_fmt(d.get('pose', {}).get('m', [0] * 16)[3::4][:3])}"
                           for d in m.get("detections", []))
         unknown = f"; {len(m['unknown'])} unknown" if m.get("unknown") else ""
         return f"frame {m.get('camera_sequence', 0)}: {found or 'nothing'}{unknown}{'; HALT' if m.get('halt') else ''}"
     if suffix == "robot/state":
-        return f"step {m.get('step', 0)}, joints {_fmt(m.get('joint_positions', []))}, gripper {m.get('gripper_width', 0):.3f} m"
+        return f"step {m.get('step', 0)}, joints {_fmt(m.get('joint_positions', []))}, gripper {float(m.get('gripper_width', 0)):.3f} m"
     if suffix in ("camera/color", "camera/depth"):
         return f"{m.get('width')}x{m.get('height')} {m.get('encoding')}"
     if suffix == "tf":

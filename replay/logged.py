@@ -84,7 +84,8 @@ class LoggedSession:
         self.foreign: dict[str, str] = {}  # topic -> schema, for channels outside the message contract
         for i, m in enumerate(reader.messages()):
             cls = message_class(m.topic)
-            if cls is None or cls.DESCRIPTOR.full_name != m.schema_name:
+            # An empty schema name: its schema record went with a damaged chunk; the contract still knows it.
+            if cls is None or (m.schema_name and cls.DESCRIPTOR.full_name != m.schema_name):
                 self.foreign.setdefault(m.topic, m.schema_name or m.message_encoding)
                 continue  # not an input of any core
             cell, suffix = split_key(m.topic)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from capture.session import OUTCOME_NAMES
 from replay.changes import parse_changes
@@ -52,7 +53,7 @@ def whatif(path: str, changes: dict, progress: bool = False) -> dict:
     if bar is not None:
         bar.close()
     planner = dict(log.settings.planner)
-    return {"log": str(path), "logged_planner": planner, "changes": changes, "episodes": rows,
+    return {"log": str(path), "warnings": log.warnings(), "logged_planner": planner, "changes": changes, "episodes": rows,
             "changed": sum(r["logged"]["outcome"] != r["whatif"]["outcome"] for r in rows)}
 
 
@@ -61,6 +62,8 @@ def cmd_whatif(args: argparse.Namespace) -> int:
     if args.policy:
         changes["policy"] = args.policy
     report = whatif(args.log, changes, progress=not args.json)
+    for warning in report.pop("warnings"):
+        print(f"twincell whatif: {warning}", file=sys.stderr)
     if args.json:
         print(json.dumps(report))
         return 0
