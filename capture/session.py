@@ -87,11 +87,8 @@ def _git_revision() -> str:
 
 
 def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
     with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def session_metadata(config: SessionConfig, settings: SessionSettings) -> dict[str, dict[str, str]]:

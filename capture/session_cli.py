@@ -106,7 +106,8 @@ def _report(summary: dict, as_json: bool) -> int:
     if rec:
         print(f"log: {summary['log']} ({rec.get('messages', '?')} messages, {rec.get('bytes', 0) / 1e6:.1f} MB, "
               f"{rec.get('lost', '?')} lost, {rec.get('malformed', '?')} malformed)")
-    print(f"look at it:  rerun mcap convert {summary['log']} -o session.rrd && rerun session.rrd")
+    print(f"look at it:  twincell view {summary['log']} -o session.rrd && rerun session.rrd")
+    print(f"re-run it:   twincell verify {summary['log']}")
     print(f"node logs:   {summary['node_logs']}")
     return _exit_code(summary)
 
