@@ -18,8 +18,11 @@ import queue
 import re
 import socket
 import struct
+import sys
+import threading
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -28,7 +31,7 @@ import zenoh
 from capture.messages import Message, message_class, topic_key
 from twincell.errors import ConfigError
 
-__all__ = ["BusConfig", "Bus", "Publisher", "Subscription", "Sample", "free_port", "pack_attachment",
+__all__ = ["BusConfig", "Bus", "Publisher", "Subscription", "Sample", "free_port", "within", "pack_attachment",
            "unpack_attachment", "ATTACHMENT_SIZE"]
 
 _ATTACHMENT = struct.Struct("<QQ")  # sequence, publish time (ns since the epoch)
@@ -187,9 +190,29 @@ class Subscription:
             except queue.Empty:
                 return out
 
-    def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
+    def close(self, timeout: float = 5.0) -> bool:
+        """Undeclare; False when Zenoh did not return within ``timeout`` s (the caller goes on)."""
+        return within(timeout, lambda: [sub.undeclare() for sub in self._subs])
+
+
+def within(timeout: float, fn: Callable[[], object]) -> bool:
+    """Run ``fn`` in a daemon thread and wait at most ``timeout`` s for it: Zenoh's undeclare and close
+    have been seen to hang at shutdown (once in a CI run), and what must be finished after them (a log's
+    footer, a node's last words) must not wait forever. True when ``fn`` returned in time."""
+    done = threading.Event()
+
+    def run() -> None:
+        try:
+            fn()
+        finally:
+            done.set()
+
+    threading.Thread(target=run, name="zenoh-close", daemon=True).start()
+    if not done.wait(timeout):
+        print(f"bus: a Zenoh close did not return within {timeout:.0f} s; going on without it", file=sys.stderr,
+              flush=True)
+        return False
+    return True
 
 
 class Bus:
@@ -258,10 +281,15 @@ class Bus:
                 time.sleep(0.05)
         return missing
 
-    def close(self) -> None:
-        try:
-            if self._token is not None:
-                self._token.undeclare()
-        finally:
-            self.session.close()
+    def close(self, timeout: float = 5.0) -> bool:
+        """Close the session; False when Zenoh did not return within ``timeout`` s."""
+
+        def close() -> None:
+            try:
+                if self._token is not None:
+                    self._token.undeclare()
+            finally:
+                self.session.close()
+
+        return within(timeout, close)
 

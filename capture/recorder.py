@@ -24,7 +24,9 @@ In Python::
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
+import os
 import signal
 import sys
 import threading
@@ -288,9 +290,14 @@ def record(config: RecorderConfig, bus_config, stop: threading.Event | None = No
             on_ready()
         return recorder.run(stop)
     finally:
-        bus.close()
+        if not bus.close():
+            global _HUNG_CLOSE
+            _HUNG_CLOSE = True
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+_HUNG_CLOSE = False  # a Zenoh close hung: the process exits without waiting for it (the log is complete)
 
 
 def _load_metadata(path: str) -> dict:
@@ -321,6 +328,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from capture.bus import BusConfig
 
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # the session asks for stacks before it kills
     args = build_parser().parse_args(argv)
     try:
         try:
@@ -336,6 +344,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"recorder: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(summary.to_dict()), flush=True)
+    if _HUNG_CLOSE:  # the interpreter's exit would wait on Zenoh's threads again
+        sys.stderr.flush()
+        os._exit(0)
     return 0
 
 

@@ -262,6 +262,11 @@ def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
             restore = signal.signal(signal.SIGINT, signal.SIG_IGN)
         try:
             summary = _shutdown(nodes, not completed or failure is not None)
+            if "recorder" in summary["killed"] or summary["nodes"].get("recorder") not in (0, None):
+                parts = [record] if record.exists() else sorted(record.parent.glob(f"{record.stem}_*{record.suffix}"))
+                notes = [n for n in (_rebuild_if_unfinished(p, progress) for p in parts) if n]
+                failure = failure or ("the recorder did not stop cleanly (its stacks are in its log); " +
+                                      ("; ".join(notes) if notes else "the log is complete"))
         finally:
             if restore is not None:
                 signal.signal(signal.SIGINT, restore)
@@ -293,11 +298,12 @@ def _shutdown(nodes: dict[str, _Node], abort: bool) -> dict:
     if abort:
         for n in workers:
             n.signal(signal.SIGINT)
+    killed = []
     for n in workers:
         if n.wait(30.0) is None:
-            n.signal(signal.SIGKILL)
-            n.wait(5.0)
-    summary: dict = {"nodes": {n.name: n.proc.returncode for n in workers}}
+            _kill(n)
+            killed.append(n.name)
+    summary: dict = {"nodes": {n.name: n.proc.returncode for n in workers}, "killed": killed}
     rec = nodes.get("recorder")
     if rec is not None:
         time.sleep(0.5)  # the workers' last messages and counts reach the recorder
@@ -305,9 +311,37 @@ def _shutdown(nodes: dict[str, _Node], abort: bool) -> dict:
         try:
             out, _ = rec.proc.communicate(timeout=60.0)
         except subprocess.TimeoutExpired:
-            rec.signal(signal.SIGKILL)
+            _kill(rec)
+            killed.append("recorder")
             out, _ = rec.proc.communicate()
         summary["nodes"]["recorder"] = rec.proc.returncode
         lines = [line for line in (out or "").splitlines() if line.startswith("{")]
         summary["recorder"] = json.loads(lines[-1]) if lines else None
     return summary
+
+
+def _kill(node: _Node) -> None:
+    """SIGKILL a node that did not stop, after asking it for its threads' stacks (into its log)."""
+    node.signal(signal.SIGUSR1)
+    time.sleep(1.0)
+    node.signal(signal.SIGKILL)
+    node.wait(5.0)
+
+
+def _rebuild_if_unfinished(record: Path, progress) -> str | None:
+    """A recorder that had to be killed leaves a log without its summary: rebuild it in place from its
+    complete chunks (what ``twincell recover`` does), so that a session never leaves a half-written log."""
+    from capture.logfile import LogReader, recover
+
+    try:
+        for _ in LogReader(record).messages():
+            pass
+        return None
+    except TwincellError as exc:
+        fixed = record.with_name(record.name + ".recovered")
+        report = recover(record, fixed)
+        os.replace(fixed, record)
+        note = (f"the log was not finished ({exc}); rebuilt from its complete chunks: {report.messages} messages "
+                f"kept")
+        progress(f"session: {note}")
+        return note

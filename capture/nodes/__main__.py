@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import importlib
+import signal
 import sys
 
 from capture.nodes.base import SessionSettings, run_node
@@ -16,6 +18,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("node", choices=NODES)
     parser.add_argument("--config", required=True, help="the session's settings (JSON)")
     args = parser.parse_args(argv)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # the session asks for stacks before it kills
     settings = SessionSettings.load(args.config)
     body = importlib.import_module(f"capture.nodes.{args.node}").main
     return run_node(args.node, settings, body)

@@ -343,3 +343,33 @@ if __name__ == "__main__":       # the publisher process of these tests
     ap.add_argument("--malformed-at", type=int, default=-1)
     a = ap.parse_args()
     publish(a.port, a.n, a.rate, a.images, a.malformed_at)
+
+
+def test_a_hung_zenoh_close_is_left_behind_not_waited_on():
+    import time as _time
+
+    from capture.bus import within
+
+    began = _time.monotonic()
+    assert within(0.2, lambda: _time.sleep(3)) is False
+    assert _time.monotonic() - began < 1.0
+    assert within(2.0, lambda: None) is True
+
+
+def test_a_session_rebuilds_a_log_its_killed_recorder_left_unfinished(tmp_path):
+    from capture.logfile import LogReader, LogWriter
+    from capture.messages import RobotState
+    from capture.session import _rebuild_if_unfinished
+
+    log = tmp_path / "s.mcap"
+    with LogWriter(log, chunk_size_mb=0.001) as w:
+        for i in range(1, 201):
+            w.write("twincell/c/robot/state", RobotState(step=i).SerializeToString(), sequence=i, publish_ns=i, log_ns=i)
+    assert _rebuild_if_unfinished(log, progress=print) is None  # a finished log is left alone
+    data = log.read_bytes()
+    log.write_bytes(data[: len(data) * 6 // 10])  # the last chunks and the summary never written
+    notes: list[str] = []
+    note = _rebuild_if_unfinished(log, progress=notes.append)
+    assert note and "rebuilt from its complete chunks" in note and notes == [f"session: {note}"]
+    steps = [RobotState.FromString(m.data).step for m in LogReader(log).messages()]  # strict: a valid file now
+    assert 100 < len(steps) < 200 and steps == list(range(1, len(steps) + 1))

@@ -108,9 +108,14 @@ def test_missing_inputs_and_a_truncated_log_are_reported_not_raised(session_log,
 
 
 def test_a_flipped_byte_in_a_chunk_is_named_with_its_offset(session_log, tmp_path, capsys):
+    from mcap.reader import make_reader
+
+    with open(session_log, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    middle = chunks[len(chunks) // 2]  # a byte inside a chunk's compressed records
     bad = tmp_path / "flipped.mcap"
     data = bytearray(session_log.read_bytes())
-    data[len(data) // 2] ^= 0xFF
+    data[middle.chunk_start_offset + middle.chunk_length // 2] ^= 0xFF
     bad.write_bytes(bytes(data))
     assert main(["verify", str(bad), "--cores", "twin,planner,plant"]) == 1
     err = capsys.readouterr().err
