@@ -102,7 +102,8 @@ def explain(path: str, at: float, episode: int | None = None) -> dict:
     twin_seq = log.inputs(d).get("twin/state")
     twin = log.get("twin/state", twin_seq) if twin_seq else None
     return {
-        "log": str(path), "warnings": log.warnings(), "episode": int(d.header.episode), "cell_time": round(d.header.stamp, 3), "step": int(d.step),
+        "log": str(path), "warnings": log.warnings(), "episode": int(d.header.episode),
+        "cell_time": round(d.header.stamp, 3), "step": int(d.step),
         "mode": MODES.get(d.mode, str(d.mode)), "stage": STAGES.get(d.stage, str(d.stage)),
         "d_ro": float(d.d_ro), "d_t": float(d.d_t), "halt_reason": d.halt_reason,
         "why": _why(d, twin.message if twin is not None else None),
@@ -158,20 +159,26 @@ def _print_tree(node: dict, depth: int) -> None:
 
 
 def _summary(suffix: str, m: dict) -> str:
+    def num(key: str) -> float:  # JSON carries infinities as strings
+        return float(m.get(key, 0))
+
+    def seen(key: str) -> str:
+        return "seen" if m.get(key) else "not seen"
+
     if suffix == "planner/decision":
-        extra = f", action {_fmt(m.get('action', []))}" if m.get("action") else f", phase {m.get('phase', '')}"
-        return f"{m.get('mode', '')}, D_ro {float(m.get('d_ro', 0)):.3f} m, D_T {float(m.get('d_t', 0)):.3f} m, reward {float(m.get('reward', 0)):.3f}{extra}"
+        extra = (f", action {_fmt(m['action'])}" if m.get("action") else f", halt: {m['halt_reason']}"
+                 if m.get("halt_reason") else f", phase {m.get('phase', '')}")
+        return f"{m.get('mode', '')}, D_ro {num('d_ro'):.3f} m, D_T {num('d_t'):.3f} m, reward {num('reward'):.3f}{extra}"
     if suffix == "twin/state":
-        return (f"D_ro {float(m.get('d_ro', 0)):.3f} m, D_gt {float(m.get('d_gt', 0)):.3f} m, stage {m.get('stage', 0)}, "
-                f"target {'seen' if m.get('target_seen') else 'not seen'}, obstacle "
-                f"{'seen' if m.get('obstacle_seen') else 'not seen'}, perception age {float(m.get('perception_age', 0)):.2f} s")
+        return (f"D_ro {num('d_ro'):.3f} m, D_gt {num('d_gt'):.3f} m, stage {m.get('stage', 0)}, target "
+                f"{seen('target_seen')}, obstacle {seen('obstacle_seen')}, perception age {num('perception_age'):.2f} s")
     if suffix in ("perception/detections", "plant/truth"):
-        found = ", ".join(f"{d.get('label')} ({float(d.get('score', 0)):.2f}) at {_fmt(d.get('pose', {}).get('m', [0] * 16)[3::4][:3])}"
-                          for d in m.get("detections", []))
+        found = ", ".join(f"{d.get('label')} ({float(d.get('score', 0)):.2f}) at "
+                          f"{_fmt(d.get('pose', {}).get('m', [0] * 16)[3::4][:3])}" for d in m.get("detections", []))
         unknown = f"; {len(m['unknown'])} unknown" if m.get("unknown") else ""
         return f"frame {m.get('camera_sequence', 0)}: {found or 'nothing'}{unknown}{'; HALT' if m.get('halt') else ''}"
     if suffix == "robot/state":
-        return f"step {m.get('step', 0)}, joints {_fmt(m.get('joint_positions', []))}, gripper {float(m.get('gripper_width', 0)):.3f} m"
+        return f"step {m.get('step', 0)}, joints {_fmt(m.get('joint_positions', []))}, gripper {num('gripper_width'):.3f} m"
     if suffix in ("camera/color", "camera/depth"):
         return f"{m.get('width')}x{m.get('height')} {m.get('encoding')}"
     if suffix == "tf":
