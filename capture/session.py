@@ -181,10 +181,9 @@ def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
                                clock=config.clock, max_steps=config.max_steps, camera_hz=config.camera_hz,
                                width=config.width, height=config.height, foreign=config.foreign,
                                foreign_steps=tuple(config.foreign_steps))
-    from capture.cores.plant import PlantConfig
+    from capture.nodes.configs import plant_config
 
-    PlantConfig(task=config.task, max_steps=config.max_steps, camera_hz=config.camera_hz, width=config.width,
-                height=config.height, foreign=config.foreign, foreign_steps=tuple(config.foreign_steps))  # its checks, now
+    plant_config(settings)  # the plant's checks (camera rate, foreign object), before any node starts
     record = Path(config.record).resolve()
     record.parent.mkdir(parents=True, exist_ok=True)
     logdir = Path(tempfile.mkdtemp(prefix="twincell-session-"))
