@@ -273,7 +273,8 @@ def _check(golden: Golden, episodes: list[dict], halts: list[bool]) -> str | Non
 
 def bless(directory: str | Path, only: list[str] | None = None, progress=print) -> dict:
     """Regenerate the golden episodes (``only``: these names) into the folder and rewrite its manifest.
-    A log is replaced only when its session completed; the manifest keeps the other entries (re-hashed).
+    A log is replaced only when its session completed and it still shows what it is there for (its
+    outcome, its halt); the manifest keeps the other entries (re-hashed).
     Returns {"manifest": ..., "blessed": [names], "problems": {name: why}}."""
     from capture.session import run_session
 
@@ -301,10 +302,13 @@ def bless(directory: str | Path, only: list[str] | None = None, progress=print) 
             if summary["interrupted"]:
                 break
             continue
-        os.replace(partial, final)
-        why = _check(golden, summary["episodes"], _halts(final) if golden.halt else [])
-        if why:
+        why = _check(golden, summary["episodes"], _halts(partial) if golden.halt else [])
+        if why:  # it no longer shows what it is there for: the old log stays
             problems[golden.name] = f"{why}: pick another seed in replay/datasets.py GOLDEN"
+            partial.unlink(missing_ok=True)
+            progress(f"    {golden.name}: not blessed ({why}); the old log stays")
+            continue
+        os.replace(partial, final)
         episode = summary["episodes"][0] if summary["episodes"] else {}
         old[golden.name] = {"file": golden.file, "shows": golden.shows, "command": golden.command(directory),
                             "regenerate": f"twincell datasets bless {directory} --only {golden.name}",
@@ -313,7 +317,7 @@ def bless(directory: str | Path, only: list[str] | None = None, progress=print) 
                             "images": _image_note(golden), "seconds_to_generate": seconds}
         blessed.append(golden.name)
         progress(f"    {golden.name}: {episode.get('outcome')} after {episode.get('steps')} steps, "
-                 f"{final.stat().st_size / 1e6:.2f} MB, {seconds} s" + (f"; PROBLEM: {why}" if why else ""))
+                 f"{final.stat().st_size / 1e6:.2f} MB, {seconds} s")
     for name, entry in list(old.items()):  # every listed file re-hashed; the ones gone dropped
         path = directory / entry.get("file", f"{name}.mcap")
         if not path.is_file():

@@ -150,3 +150,15 @@ def test_bless_runs_the_declared_sessions_and_rewrites_the_manifest(tmp_path, mo
     assert not list(tmp_path.glob(".*.mcap"))
     [row] = [r for r in catalog(tmp_path) if r["name"] == "tiny"]
     assert (row["outcome"], row["manifest"], row["images"]) == ("overtime", "ok", "none")
+
+
+@pytest.mark.slow
+def test_bless_keeps_the_old_log_when_the_new_one_no_longer_shows_its_outcome(tmp_path, monkeypatch):
+    wrong = datasets.Golden("tiny", "expects a success it cannot reach in three steps",
+                            ("--task", "button_press", "--ground-truth", "--max-steps", "3"), "success")
+    monkeypatch.setattr(datasets, "GOLDEN", (wrong,))
+    (tmp_path / "tiny.mcap").write_bytes(b"the blessed log")
+    result = bless(tmp_path, progress=lambda _: None)
+    assert result["blessed"] == [] and "expected outcome success, got overtime" in result["problems"]["tiny"]
+    assert (tmp_path / "tiny.mcap").read_bytes() == b"the blessed log"
+    assert not list(tmp_path.glob(".*.mcap"))
