@@ -114,9 +114,12 @@ class _Recorder:
         self.bar.set_postfix(success=f"{row['success_rate']:.2f}", collide=f"{row['collision_rate']:.2f}")
 
     def save(self, model, path: Path) -> Path:
+        """A policy file of the model as it is now (PPO's Gaussian actor, or SAC's squashed one)."""
         from learn.policy import save_actor
 
-        return save_actor(model.policy, path, {**self.meta, "cell_steps": self.cell_steps})
+        meta = {**self.meta, "cell_steps": self.cell_steps}
+        return save_actor(model.policy, path, meta) if hasattr(model.policy, "mlp_extractor") else \
+            _save_sac(model, path, meta)
 
     def write_curve(self) -> None:
         if not self.rows:
@@ -209,10 +212,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, command: 
         recorder.bar.close()
     wall = time.perf_counter() - start
     policy_path = out / "policy.policy"
-    if config.algo == "ppo":
-        recorder.save(model, policy_path)
-    else:
-        _save_sac(model, policy_path, {**meta, "cell_steps": recorder.cell_steps})
+    recorder.save(model, policy_path)
     recorder.write_curve()
     summary = {"policy": str(policy_path), "task": config.env.task, "algo": config.algo, "mode": config.env.mode,
                "cell_steps": recorder.cell_steps, "agent_steps": recorder.agent_steps,

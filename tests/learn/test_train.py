@@ -36,8 +36,10 @@ def test_sac_trains_and_its_policy_loads_squashed(tmp_path):
 
     from learn.policy import load_policy
 
-    summary = train(TrainConfig(env=EnvConfig(task="button_press"), algo="sac", steps=2_500, seed=0, n_envs=4),
-                    tmp_path / "sac", progress=False)
+    summary = train(TrainConfig(env=EnvConfig(task="button_press"), algo="sac", steps=2_500, seed=0, n_envs=4,
+                                checkpoint_every=1_000), tmp_path / "sac", progress=False)
     policy = load_policy(summary["policy"], "button_press")
     action = policy.act(np.zeros(24, dtype=np.float32))
     assert policy.meta["squash"] and np.all(np.abs(action) < 1.0)
+    checkpoints = sorted((tmp_path / "sac" / "checkpoints").glob("*.policy"))  # SAC's checkpoints are SAC's actor
+    assert len(checkpoints) >= 2 and all(load_policy(c, "button_press").meta["squash"] for c in checkpoints)
