@@ -8,8 +8,6 @@ from pathlib import Path
 
 __all__ = ["add_session_parsers", "session_config"]
 
-# capture.perception.evaluate.FOREIGN_KINDS (a test keeps them equal), not imported: it pulls in OpenCV
-FOREIGN_NAMES = ("sphere", "box", "red-sphere", "red-box")
 
 
 def _positive(value: str) -> int:
@@ -17,6 +15,16 @@ def _positive(value: str) -> int:
     if n < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
     return n
+
+
+def _foreign_kind(value: str) -> str:
+    """A kind of ``twin.foreign.FOREIGN_KINDS``, looked up only when given (the twin package loads SAPIEN,
+    which would slow every ``twincell`` call)."""
+    from twin.foreign import FOREIGN_KINDS
+
+    if value not in FOREIGN_KINDS:
+        raise argparse.ArgumentTypeError(f"unknown foreign object {value!r}; kinds: {', '.join(FOREIGN_KINDS)}")
+    return value
 
 
 def _steps(value: str) -> tuple[int, int]:
@@ -59,8 +67,9 @@ def add_session_parsers(sub) -> None:
     p.add_argument("--height", type=_positive, default=480, help="camera image height, pixels (default 480)")
     p.add_argument("--camera-hz", type=float, default=12.0, help="camera frame rate, at most 20 (default 12)")
     p.add_argument("--max-steps", type=_positive, default=1500, help="episode limit, control steps (default 1500)")
-    p.add_argument("--foreign", choices=FOREIGN_NAMES,
-                   help="put an object no model knows into the workspace (perception halts the arm)")
+    p.add_argument("--foreign", type=_foreign_kind,
+                   help="put an object no model knows into the workspace (perception halts the arm): a kind of "
+                        "twin.foreign.FOREIGN_KINDS, e.g. sphere")
     p.add_argument("--foreign-steps", type=_steps, metavar="A:B",
                    help="with --foreign: it is there from control step A until step B (default 20:60)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")

@@ -20,6 +20,7 @@ from capture.cores.convert import (Output, Sequencer, calibration, color_image, 
 from capture.messages import EpisodeEvent, EpisodeOutcome, RobotCommand, RobotState, topic_key
 from planning import zu3
 from twin.cell import Cell, CellConfig, CellState, camera_pose
+from twin.foreign import FOREIGN_KINDS, add_foreign_object, place_foreign
 from twincell.errors import ConfigError
 
 __all__ = ["PlantConfig", "PlantCore", "camera_tick", "validate_command", "foreign_place"]
@@ -35,7 +36,7 @@ class PlantConfig:
     obstacle go on ``plant/truth`` only, for the twin with ``--ground-truth`` and for comparison.
     ``render`` off, a camera's frames are counted but not taken: replay re-simulates a plant so, and its
     robot states and tf come out as live (they name the frames and carry the camera's fixed pose).
-    ``foreign``: an object no model knows (a kind of ``capture.perception.evaluate.FOREIGN_KINDS``) stands
+    ``foreign``: an object no model knows (a kind of ``twin.foreign.FOREIGN_KINDS``) stands
     in the workspace, at a place drawn from the episode's seed, during control steps
     [``foreign_steps[0]``, ``foreign_steps[1]``), and far out of the cell otherwise; the arm touching it
     is a collision."""
@@ -60,8 +61,6 @@ class PlantConfig:
         if self.max_steps < 1:
             raise ConfigError(f"max_steps must be at least 1, got {self.max_steps}")
         if self.foreign is not None:
-            from capture.perception.evaluate import FOREIGN_KINDS
-
             if self.foreign not in FOREIGN_KINDS:
                 raise ConfigError(f"foreign object kind must be one of {', '.join(FOREIGN_KINDS)}, "
                                   f"got {self.foreign!r}")
@@ -85,7 +84,6 @@ def camera_tick(step: int, camera_hz: float, control_hz: float = 20.0) -> bool:
 def foreign_place(seed: int, target_xy, goal_xy) -> np.ndarray:
     """Where an episode's foreign object stands (x, y): drawn from the seed, 10 cm or more from the target
     and off the camera's view of it, and clear of the arm's path (home to target, target to goal)."""
-    from capture.perception.evaluate import place_foreign
     from planning.kinematics import tcp_pose
 
     home = tcp_pose(zu3.HOME_Q)[:2, 3]
@@ -140,8 +138,6 @@ class PlantCore:
                  "target_label": self.cell.task.target_label}
         self._foreign = None
         if self.config.foreign is not None:
-            from capture.perception.evaluate import add_foreign_object
-
             xy = foreign_place(seed, self.state.target_pose[:2, 3], self.state.goal_position)
             entity = add_foreign_object(self.cell, self.config.foreign, xy, collision=True)
             self._foreign = (entity, entity.pose)
@@ -251,7 +247,6 @@ class PlantCore:
         unknown = []
         if self.foreign_present(s.step):
             from capture.perception.core import UnknownObject
-            from capture.perception.evaluate import FOREIGN_KINDS
 
             size = np.broadcast_to(np.asarray(FOREIGN_KINDS[self.config.foreign][1], float), (3,))
             unknown.append(UnknownObject(np.asarray(self._foreign[1].p, float), 2 * size, 0, None, 0.0))

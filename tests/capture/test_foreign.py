@@ -10,8 +10,7 @@ import pytest
 from capture.cores.perception import PerceptionCore
 from capture.cores.plant import PlantConfig, PlantCore
 from capture.messages import EpisodeOutcome, RobotCommand
-from capture.perception.evaluate import FOREIGN_KINDS
-from capture.session_cli import FOREIGN_NAMES
+from twin.foreign import FOREIGN_KINDS
 from twincell.errors import ConfigError
 
 
@@ -19,8 +18,13 @@ def _by(outputs):
     return {o.suffix: o for o in outputs}
 
 
-def test_the_session_offers_every_foreign_kind():
-    assert FOREIGN_NAMES == tuple(FOREIGN_KINDS)
+def test_the_session_refuses_an_unknown_foreign_kind_and_lists_the_kinds(capsys):
+    from twincell.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["session", "--task", "button_press", "--foreign", "teapot"])
+    err = capsys.readouterr().err
+    assert "unknown foreign object 'teapot'" in err and all(kind in err for kind in FOREIGN_KINDS)
 
 
 def test_foreign_options_are_checked():
