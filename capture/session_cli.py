@@ -9,7 +9,6 @@ from pathlib import Path
 __all__ = ["add_session_parsers", "session_config"]
 
 
-
 def _positive(value: str) -> int:
     n = int(value)
     if n < 1:

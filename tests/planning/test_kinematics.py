@@ -280,6 +280,17 @@ def test_rotvec_round_trip_including_zero_and_pi() -> None:
     np.testing.assert_allclose(tf.rotvec_to_matrix([0, 0, 0.7]), tf.rot_z(0.7), atol=1e-15)
 
 
+def test_quaternions_of_a_few_matrices_have_the_bits_of_the_batched_path() -> None:
+    # One to four matrices take a plain-float path; replay compares logged poses byte for byte.
+    rng = np.random.default_rng(23)
+    R = np.concatenate([random_rotations(rng, 300), tf.rotvec_to_matrix(np.array([[math.pi, 0, 0], [0, 0, 1e-9]])),
+                        np.eye(3)[None], np.diag([-1.0, 1.0, -1.0])[None]])
+    batched = tf.matrix_to_quat(R)  # more than four: the numpy path
+    assert np.array_equal(batched, np.stack([tf.matrix_to_quat(m) for m in R]))
+    assert np.array_equal(batched[:3], tf.matrix_to_quat(R[:3])) and tf.matrix_to_quat(R[:2][None]).shape == (1, 2, 4)
+    assert tf.matrix_to_quat(np.zeros((0, 3, 3))).shape == (0, 4)
+
+
 def test_quaternion_and_rpy_round_trips() -> None:
     rng = np.random.default_rng(22)
     R = random_rotations(rng, 2000)
