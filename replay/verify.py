@@ -205,13 +205,15 @@ class _Checker:
         """A logged output whose logged inputs are not all in the log: it cannot be re-run."""
         self._diverged(suffix, logged.raw.sequence, message, logged, "unproduced", ())
 
-    def finish(self, topics: tuple[str, ...], until: dict[str, int] | None = None) -> None:
-        """Logged messages of ``topics`` that the re-run never produced (up to the sequence ``until``
-        names per topic: a log may end before a core's last outputs were recorded)."""
-        for suffix in topics:
+    def finish(self, every: tuple[str, ...] = (), produced: tuple[str, ...] = ()) -> None:
+        """Note the first logged message the re-run never made: of the ``every`` topics any of them; of
+        the ``produced`` topics only those up to the last sequence it made there (a log may end before a
+        core's last outputs were recorded)."""
+        for suffix in (*every, *produced):
             made = self.produced.get(suffix, set())
+            until = max(made, default=0) if suffix in produced else None
             for logged in self.log.ordered(suffix):
-                if logged.raw.sequence not in made and (until is None or logged.raw.sequence <= until.get(suffix, 0)):
+                if logged.raw.sequence not in made and (until is None or logged.raw.sequence <= until):
                     self.guard(lambda x: self.unproduced(suffix, x.message, x), logged)
                     break
 
@@ -251,8 +253,7 @@ def _rerun_perception(log: LoggedSession, checker: _Checker, tick: Callable[[], 
     for logged in log.ordered("perception/detections"):
         tick()
         checker.guard(step, logged)
-    checker.finish(("perception/detections", "perception/poses", "safety"),
-                   until={k: max(checker.produced.get(k, {0})) for k in ("perception/poses", "safety")})
+    checker.finish(produced=("perception/poses", "safety"))
 
 
 def _rerun_twin(log: LoggedSession, checker: _Checker, tick: Callable[[], None]) -> None:
@@ -281,7 +282,7 @@ def _rerun_twin(log: LoggedSession, checker: _Checker, tick: Callable[[], None])
     for logged in log.ordered("twin/state"):
         tick()
         checker.guard(step, logged)
-    checker.finish(("twin/state", "twin/scene"), until={"twin/scene": max(checker.produced.get("twin/scene", {0}))})
+    checker.finish(produced=("twin/scene",))
 
 
 def _rerun_planner(log: LoggedSession, checker: _Checker, tick: Callable[[], None], changes: dict) -> None:
@@ -307,7 +308,7 @@ def _rerun_planner(log: LoggedSession, checker: _Checker, tick: Callable[[], Non
     for logged in log.ordered("planner/decision"):
         tick()
         checker.guard(step, logged)
-    checker.finish(("planner/decision", "robot/command"))
+    checker.finish(every=("planner/decision", "robot/command"))
 
 
 def _rerun_plant(log: LoggedSession, checker: _Checker, tick: Callable[[], None]) -> None:
@@ -341,8 +342,7 @@ def _rerun_plant(log: LoggedSession, checker: _Checker, tick: Callable[[], None]
         end = log.ends.get(episode)
         if not core.done and end is not None and end.outcome == EpisodeOutcome.EPISODE_OUTCOME_ABORTED:
             checker.check([core.end_event(end.outcome)], log.get("episode", end.header.sequence))
-    checker.finish(("robot/state", "tf", "plant/truth", "episode"),
-                   until={k: max(checker.produced.get(k, {0})) for k in ("robot/state", "tf", "plant/truth", "episode")})
+    checker.finish(produced=("robot/state", "tf", "plant/truth", "episode"))
 
 
 # -- the verb ---------------------------------------------------------------------------------------
