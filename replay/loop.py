@@ -16,6 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from capture.cores.convert import Output
+from capture.cores.twin_update import RestingFrame
 from capture.messages import EpisodeOutcome
 from capture.nodes.base import SessionSettings
 
@@ -66,7 +67,7 @@ class Loop:
         frames: dict[int, tuple] = {}      # camera sequence -> (detections, its sequence)
         pending_frame: dict[str, tuple] = {}
         latest = None
-        first_frame = newest_frame = 0
+        resting = RestingFrame(lag)
         min_d_ro, rl, halted = float("inf"), 0, 0
         while True:
             by_suffix: dict[str, list[Output]] = {}
@@ -92,10 +93,7 @@ class Loop:
             if self.settings.source == "truth":
                 det = (truth.message, truth.sequence)
             else:
-                if camera:
-                    newest_frame = camera
-                    first_frame = first_frame or camera
-                wanted = newest_frame - lag if newest_frame and newest_frame - lag >= first_frame else 0
+                wanted = resting.wanted(camera)
                 det = frames.get(wanted) if wanted else None
                 for old in [c for c in frames if c < wanted]:
                     del frames[old]

@@ -23,7 +23,7 @@ from twin.cell import Cell, CellConfig
 from twin.obstacle import obstacle_half_extents
 from twincell.errors import ConfigError
 
-__all__ = ["TwinConfig", "TwinCore", "DETECTION_SOURCES"]
+__all__ = ["TwinConfig", "TwinCore", "RestingFrame", "DETECTION_SOURCES"]
 
 DETECTION_SOURCES = {"perception": "perception/detections", "truth": "plant/truth"}
 MAX_PREDICTION = 0.25  # s: the longest the twin carries an obstacle sighting forward
@@ -48,6 +48,24 @@ class TwinConfig:
     @property
     def detections_topic(self) -> str:
         return DETECTION_SOURCES[self.source]
+
+
+@dataclass
+class RestingFrame:
+    """Which camera frame a robot state's twin state rests on: the one ``lag`` frames before the newest
+    the plant has taken in this episode (0: none yet; the twin goes on with the newest it has). One
+    rule for the live twin node and replay's in-process loop; make a new one each episode."""
+
+    lag: int
+    first: int = 0
+    newest: int = 0
+
+    def wanted(self, camera_sequence: int) -> int:
+        """The frame for a robot state that names ``camera_sequence`` (0: it took none)."""
+        if camera_sequence:
+            self.newest = camera_sequence
+            self.first = self.first or camera_sequence
+        return self.newest - self.lag if self.newest and self.newest - self.lag >= self.first else 0
 
 
 class TwinCore:

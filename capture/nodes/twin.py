@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import time
 
-from capture.cores.twin_update import TwinCore
+from capture.cores.twin_update import RestingFrame, TwinCore
 from capture.messages import Detections, EpisodeEvent, RobotState
 from capture.nodes.base import NodeContext, log
 from capture.nodes.configs import twin_config
@@ -32,8 +32,8 @@ def main(ctx: NodeContext) -> None:
     by_camera: dict[int, tuple] = {}
     by_robot_seq: dict[int, tuple] = {}
     late = 0
-    first_frame = newest_frame = 0
     lag = s.perception_lag if s.clock == "lockstep" else 0
+    frames = RestingFrame(lag)
     wait = s.perception_timeout if s.clock == "lockstep" else 0.2
     while not ctx.stop.is_set():
         got = ctx.receive(sub, types, 0.05)
@@ -53,14 +53,11 @@ def main(ctx: NodeContext) -> None:
                 if episode not in episodes.starts:
                     break
                 core.start_episode(episodes.starts.pop(episode), episode)
-                latest, first_frame, newest_frame = None, 0, 0
-            if robot.camera_sequence:
-                newest_frame = robot.camera_sequence
-                first_frame = first_frame or newest_frame
+                latest, frames = None, RestingFrame(lag)
             if s.source == "truth":
                 wanted, det = r_seq, by_robot_seq.get(r_seq)
             else:
-                wanted = newest_frame - lag if newest_frame and newest_frame - lag >= first_frame else 0
+                wanted = frames.wanted(robot.camera_sequence)
                 det = by_camera.get(wanted) if wanted else None
             if det is None and wanted and time.monotonic() - since < wait:
                 break  # not here yet: wait for it (in order)

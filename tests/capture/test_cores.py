@@ -237,3 +237,14 @@ def test_twin_does_not_take_a_target_that_jumps_behind_the_fingers():
     assert np.allclose(from_matrix(state.target_pose)[:3, 3], handle[:3, 3], atol=1e-3)
     state = twin.update((robot_at(far, 0.3), 3), (seen(jumped, 0.3), 3))[0].message  # seen from afar: taken
     assert from_matrix(state.target_pose)[0, 3] == pytest.approx(jumped[0, 3], abs=1e-3)
+
+
+def test_a_robot_state_rests_on_the_frame_lag_frames_before_the_newest():
+    from capture.cores.twin_update import RestingFrame
+
+    lagged = RestingFrame(lag=1)
+    # camera sequences the robot states name (0: no frame that period); the first frame has none before it
+    assert [lagged.wanted(c) for c in (0, 5, 0, 6, 6, 0, 7)] == [0, 0, 0, 5, 5, 5, 6]
+    assert [RestingFrame(lag=0).wanted(c) for c in (0, 3)] == [0, 3]
+    two = RestingFrame(lag=2)
+    assert [two.wanted(c) for c in (4, 5, 6)] == [0, 0, 4]
