@@ -26,14 +26,10 @@ _IMAGE_FIELDS = ("width", "height", "encoding", "step", "frame_id")
 
 def _episode_spans(log: LoggedSession) -> list[tuple[int, float, float]]:
     """(episode, start, end) in log cell time: the episodes one after the other, each from 0 s."""
-    last: dict[int, float] = {}
-    for m in log.ordered("planner/decision"):
-        h = m.message.header
-        last[h.episode] = max(last.get(h.episode, 0.0), h.stamp)
+    lengths = log.episode_seconds
     spans, offset = [], 0.0
-    for episode in sorted(set(last) | set(log.starts)):
-        end = log.ends.get(episode)
-        length = end.duration if end is not None and end.duration else last.get(episode, 0.0)
+    for episode in sorted(set(lengths) | set(log.starts)):
+        length = lengths.get(episode, 0.0)
         spans.append((episode, offset, offset + length))
         offset += length
     return spans

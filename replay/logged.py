@@ -134,14 +134,22 @@ class LoggedSession:
         return (logged.raw.log_time - (self.first_ns or logged.raw.log_time)) / 1e9
 
     @property
+    def episode_seconds(self) -> dict[int, float]:
+        """s of cell time of each episode: its end event's duration, or for one whose end is not in the log
+        the last stamp of its robot states and planner decisions."""
+        ends: dict[int, float] = {}
+        for suffix in ("robot/state", "planner/decision"):
+            for logged in self.topics.get(suffix, {}).values():
+                try:
+                    h = logged.message.header
+                except MalformedMessage:
+                    continue
+                ends[h.episode] = max(ends.get(h.episode, 0.0), h.stamp)
+        ends.update({e: end.duration for e, end in self.ends.items() if end.duration})
+        return ends
+
+    @property
     def cell_seconds(self) -> float:
         """s of cell time the log covers, over all its episodes: the real time of a cell at 20 Hz (a
         lockstep session runs faster or slower than that; its log time says how fast the machine was)."""
-        ends: dict[int, float] = {}
-        for logged in self.topics.get("robot/state", {}).values():
-            try:
-                h = logged.message.header
-            except MalformedMessage:
-                continue
-            ends[h.episode] = max(ends.get(h.episode, 0.0), h.stamp)
-        return sum(ends.values())
+        return sum(self.episode_seconds.values())
