@@ -30,6 +30,10 @@ __all__ = ["CellConfig", "CellState", "Cell", "Frame", "CAMERA_EYE", "CAMERA_TAR
            "ensure_vulkan_icd"]
 
 CAMERA_EYE = (0.80, -0.50, 0.50)
+# The camera's shaders: SAPIEN's forward "minimal" pipeline with float positions and the segmentation as
+# its own target, so that colour, position and segmentation are what the deferred default gives (the
+# same pixels but at about 1 in 10,000 silhouette pixels, measured) in half the time on lavapipe.
+CAMERA_SHADERS = Path(__file__).resolve().parent / "shaders" / "fast"
 CAMERA_TARGET = (0.30, 0.02, 0.14)
 LAVAPIPE_ICD = "/usr/share/vulkan/icd.d/lvp_icd.json"
 ARRIVE_DISTANCE = 0.003  # P_Arrive: D_gt < 3 mm (paper §3.4.3)
@@ -239,8 +243,14 @@ class Cell:
     def _build_camera(self):
         c = self.config
         # D435i colour field of view: about 69° x 42°; keep its vertical one at the image's aspect.
-        cam = self.scene.add_camera("camera", c.width, c.height, math.radians(42.5), 0.1, 3.0)
-        cam.entity.set_pose(_look_at(CAMERA_EYE, CAMERA_TARGET))
+        cam = sapien.render.RenderCameraComponent(c.width, c.height, str(CAMERA_SHADERS))
+        cam.set_fovy(math.radians(42.5), compute_x=True)
+        cam.near, cam.far = 0.1, 3.0
+        mount = sapien.Entity()
+        mount.add_component(cam)
+        mount.name = cam.name = "camera"
+        self.scene.add_entity(mount)
+        mount.set_pose(_look_at(CAMERA_EYE, CAMERA_TARGET))
         return cam
 
     # -- episode --------------------------------------------------------------------------------
@@ -443,8 +453,9 @@ class Cell:
         rgba = self.camera.get_picture("Color")
         position = self.camera.get_picture("Position")
         seg = self.camera.get_picture("Segmentation")
-        color = np.clip(rgba[..., :3] * 255.0 + 0.5, 0, 255).astype(np.uint8)
-        depth = np.where(position[..., 3] < 1.0, -position[..., 2], 0.0).astype(np.float32)
+        color = np.empty(rgba.shape[:2] + (3,), np.uint8)
+        np.clip(rgba[..., :3] * np.float32(255.0) + np.float32(0.5), 0, 255, out=color, casting="unsafe")
+        depth = np.where(position[..., 3] < 1.0, -position[..., 2], np.float32(0.0))
         labels = {e.per_scene_id: e.name for e in self.scene.entities if e.name}
         pose = pose_matrix(self.camera.entity.pose) @ np.linalg.inv(_CV_FROM_SAPIEN)
         return Frame(color=color, depth=depth, segmentation=seg[..., 1].astype(np.int32), labels=labels,

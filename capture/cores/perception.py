@@ -31,6 +31,8 @@ class PerceptionNodeConfig:
     link_margin: float = 0.01  # m the robot's link boxes grow by before they are cut out
     hand_radius: float = 0.06  # m around the TCP where an unknown blob is what the gripper holds
     known_radius: float = 0.035  # m (in x, y) from where a known part was last seen: a blob there is that part
+    track: bool = True  # start each object's fit from its fit in the previous frame (perceive's prior)
+    track_refresh: int = 12  # every this many frames of an episode, the global search instead (once a second)
 
     def perception_config(self, width: int, height: int) -> PerceptionConfig:
         return PerceptionConfig(width=width, height=height)
@@ -57,6 +59,9 @@ class PerceptionCore:
         self._clean_frames = 0
         self._last_known: dict[str, np.ndarray] = {}  # label -> pose where each known part was last seen
         self._configs: dict[tuple[int, int], PerceptionConfig] = {}
+        self._prior: dict[str, np.ndarray] = {}  # label -> the fit's parameters in the previous frame
+        self._prior_seq: int | None = None  # the detections that prior came from
+        self._frames = 0  # frames of this episode perceived
 
     def key(self, suffix: str) -> str:
         return topic_key(self.config.cell, suffix)
@@ -65,6 +70,7 @@ class PerceptionCore:
         """A new episode starts with a clear workspace state."""
         self.episode, self.halted, self.reason, self._clean_frames = episode, False, "", 0
         self._last_known = {}
+        self._prior, self._prior_seq, self._frames = {}, None, 0
 
     def process(self, episode: int, color: tuple[RawImage, int], depth: tuple[RawImage, int],
                 calib: tuple[CameraCalibration, int], tf: tuple[FrameTransforms, int]) -> list[Output]:
@@ -74,8 +80,14 @@ class PerceptionCore:
         t = c.timestamp.seconds + c.timestamp.nanos * 1e-9
         inputs = [(self.key("camera/color"), c_seq), (self.key("camera/depth"), d_seq),
                   (self.key("camera/calibration"), k_seq), (self.key("tf"), f_seq)]
-        result, poses = self._perceive(c, d, k, f)
+        prior = self._prior if self.config.track and self._frames % self.config.track_refresh else {}
+        if prior:  # this frame's detections rest on the last ones too
+            inputs.append((self.key("perception/detections"), self._prior_seq))
+        result, poses = self._perceive(c, d, k, f, prior)
         n = self.seq.next("perception/detections")
+        self._frames += 1
+        self._prior = {d.label: d.params for d in result.detections if d.params is not None}
+        self._prior_seq = n
         events = self._safety_events(result, t, episode, [(self.key("perception/detections"), n)])
         detections = detections_message(result, header(n, t, episode, inputs), c_seq)
         detections.halt, detections.halt_reason = self.halted, self.reason
@@ -101,7 +113,8 @@ class PerceptionCore:
                 self._clean_frames = 0
         return out
 
-    def _perceive(self, c: RawImage, d: RawImage, k: CameraCalibration, f: FrameTransforms):
+    def _perceive(self, c: RawImage, d: RawImage, k: CameraCalibration, f: FrameTransforms,
+                  prior: dict[str, np.ndarray]):
         try:
             color, depth = image_array(c), image_array(d)
             if len(k.K) != 9:
@@ -119,7 +132,8 @@ class PerceptionCore:
                 return PerceptionResult([], [], f"bad frame: {exc}"), {}
         frame = CameraFrame(color=color, depth=depth, intrinsics=np.asarray(k.K, float).reshape(3, 3),
                             camera_pose=poses["camera"])
-        result = perceive(frame, self._configs[key], exclude_boxes=link_boxes(poses, self.config.link_margin))
+        result = perceive(frame, self._configs[key], exclude_boxes=link_boxes(poses, self.config.link_margin),
+                          prior=prior)
         result = self._explain_unknown(result, poses)
         for d in result.detections:
             if d.kind != "obstacle":

@@ -4,6 +4,8 @@ return), intrinsics K and the world-from-camera pose in OpenCV axes."""
 
 from __future__ import annotations
 
+import functools
+import statistics
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -61,31 +63,58 @@ class DepthNoise:
 NO_NOISE = DepthNoise(0.0, 0.0, 0.0, 0.0, 0.02, 1e9, 0.0)
 
 
+@functools.lru_cache(maxsize=2)
+def _normal_table(bits: int) -> np.ndarray:
+    """Standard normal quantiles at the centres of 2**bits equal-probability bins: a uniform integer of
+    that many bits looked up in it is a normal draw (inverse-transform sampling), about ten times
+    cheaper than drawing the normals themselves (tails: 2.9 sigma at 8 bits, 4.3 at 16)."""
+    inv = statistics.NormalDist().inv_cdf
+    n = 1 << bits
+    return np.array([inv((i + 0.5) / n) for i in range(n)], np.float32)
+
+
+def _normal(rng: np.random.Generator, shape: tuple[int, ...], bits: int) -> np.ndarray:
+    """float32 standard normal draws of ``shape`` quantised to 2**bits levels (``_normal_table``)."""
+    dtype = np.uint8 if bits == 8 else np.uint16
+    return _normal_table(bits)[rng.integers(0, 1 << bits, shape, dtype=dtype)]
+
+
 def apply_depth_noise(color: np.ndarray, depth: np.ndarray, noise: DepthNoise,
                       rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Return (colour, depth) with the noise model applied; 0 in ``depth`` stays 'no return'."""
-    depth = np.asarray(depth, dtype=np.float32)
-    valid = depth > 0
-    z = depth.astype(np.float64)
-    noisy = z + rng.standard_normal(z.shape) * (noise.sigma0 + noise.sigma2 * z * z)
+    """Return (colour, depth) with the noise model applied; 0 in ``depth`` stays 'no return'. Drawn in
+    float32 and the normals from quantile tables (a frame pair takes about 1.5 million draws, on the
+    plant's path at 12 Hz)."""
+    z = np.asarray(depth, dtype=np.float32)
+    valid = z > 0
+    sigma = np.float32(noise.sigma2) * z * z
+    sigma += np.float32(noise.sigma0)
+    noisy = _normal(rng, z.shape, 16)
+    noisy *= sigma
+    noisy += z
     drop = ~valid | (noisy <= 0) | (z > noise.max_range)
     if noise.dropout > 0:
-        drop |= rng.random(z.shape) < noise.dropout
+        drop |= rng.random(z.shape, dtype=np.float32) < noise.dropout
     if noise.edge_dropout > 0:
-        zz = np.where(valid, z, 10.0)
+        zz = np.where(valid, z, np.float32(10.0))
         jump = np.zeros(z.shape, dtype=bool)
-        dx = np.abs(np.diff(zz, axis=1)) > noise.edge_jump
-        dy = np.abs(np.diff(zz, axis=0)) > noise.edge_jump
+        dx = np.abs(zz[:, 1:] - zz[:, :-1]) > noise.edge_jump
+        dy = np.abs(zz[1:] - zz[:-1]) > noise.edge_jump
         jump[:, 1:] |= dx
         jump[:, :-1] |= dx
         jump[1:, :] |= dy
         jump[:-1, :] |= dy
-        drop |= jump & (rng.random(z.shape) < noise.edge_dropout)
-    out = np.where(drop, 0.0, noisy).astype(np.float32)
+        edge = np.flatnonzero(jump)  # a draw for each edge pixel only
+        drop.flat[edge[rng.random(len(edge), dtype=np.float32) < noise.edge_dropout]] = True
+    noisy[drop] = 0.0
     if noise.color_sigma > 0:
-        c = color.astype(np.float32) + rng.standard_normal(color.shape).astype(np.float32) * noise.color_sigma
-        color = np.clip(c + 0.5, 0, 255).astype(np.uint8)
-    return color, out
+        c = _normal(rng, color.shape, 8)
+        c *= np.float32(noise.color_sigma)
+        c += color
+        c += np.float32(0.5)
+        color = np.empty(color.shape, np.uint8)
+        np.clip(c, 0, 255, out=c)
+        color[...] = c  # truncates, as astype does
+    return color, noisy
 
 
 class SapienCameraSource:

@@ -45,6 +45,9 @@ def add_perceive_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-noise", action="store_true", help="perceive the renderer's exact depth")
     p.add_argument("--refine", choices=("icp", "gauss-newton"), default="icp",
                    help="targets' refinement after the global search: Open3D ICP (default) or the constrained Gauss-Newton")
+    p.add_argument("--track", type=_non_negative, nargs="?", const=12, default=0, metavar="N",
+                   help="track objects from frame to frame as the perception node does, with the global search "
+                        "every N-th frame (default N 12; without the option each frame is perceived on its own)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_perceive)
     return p
@@ -59,7 +62,7 @@ def cmd_perceive(args: argparse.Namespace) -> int:
     for task in tasks:
         cfg = EvalConfig(task=task, obstacle=None if args.no_obstacle else args.obstacle, motion=args.motion,
                          frames=args.frames, seed=args.seed, frames_per_seed=args.frames_per_seed,
-                         noise=not args.no_noise, foreign=args.foreign)
+                         noise=not args.no_noise, foreign=args.foreign, track=args.track)
         reports[task] = evaluate(cfg, PerceptionConfig(width=cfg.width, height=cfg.height, refine=args.refine))
         if not args.json:
             _print_report(reports[task])

@@ -19,6 +19,7 @@ into one mask, and the hidden part of the model counts neither for nor against i
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import cv2
@@ -104,7 +105,8 @@ class PerceptionConfig:
 class Detection:
     """A known object: its label, pose (4x4 world, in the twin's convention: what ``CellState.target_pose``
     or ``obstacle_pose`` says), label score, mask size, kind ("target", "obstacle" or "fixture") and the
-    label score of every model that was tried on the mask."""
+    label score of every model that was tried on the mask; ``params``: the model's parameters of the fit
+    (what ``perceive``'s ``prior`` takes to track the object into the next frame)."""
 
     label: str
     pose: np.ndarray
@@ -112,6 +114,7 @@ class Detection:
     pixel_count: int
     kind: str = "target"
     scores: dict[str, float] = field(default_factory=dict)
+    params: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -319,16 +322,19 @@ def _masks(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> _Scen
 
 
 def perceive(frame: CameraFrame, config: PerceptionConfig = PerceptionConfig(),
-             exclude_boxes=None) -> PerceptionResult:
+             exclude_boxes=None, prior: Mapping[str, np.ndarray] | None = None) -> PerceptionResult:
     """Detect and localise the known objects of one frame. ``exclude_boxes``: (pose 4x4, half extents)
     pairs of known bodies to ignore, such as the robot's links (``evaluate.robot_boxes``); without them the
-    arm's parts in the workspace are reported as unknown objects. Never raises on bad input: an unusable
-    frame gives no detection and ``reason`` says why."""
+    arm's parts in the workspace are reported as unknown objects. ``prior``: label -> ``Detection.params``
+    of the previous frame, to track those objects (their fit starts there instead of from the global
+    search, which it falls back to when the tracked fit does not score ``min_score``); the result is a
+    function of (frame, config, boxes, prior). Never raises on bad input: an unusable frame gives no
+    detection and ``reason`` says why."""
     why = _check(frame, config)
     if why is not None:
         return PerceptionResult([], [], why)
     try:
-        return _perceive(frame, config, exclude_boxes)
+        return _perceive(frame, config, exclude_boxes, prior or {})
     except (np.linalg.LinAlgError, FloatingPointError, cv2.error) as exc:  # degenerate numerics: no result
         return PerceptionResult([], [], f"perception failed on this frame: {type(exc).__name__}: {exc}")
 
@@ -346,7 +352,8 @@ def _cloud(points: np.ndarray, config: PerceptionConfig) -> tuple[np.ndarray, ob
     return pts, point_cloud(pts[:300])
 
 
-def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> PerceptionResult:
+def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes,
+              prior: Mapping[str, np.ndarray]) -> PerceptionResult:
     scene = _masks(frame, config, exclude_boxes)
     if isinstance(scene, str):
         return PerceptionResult([], [], scene)
@@ -418,18 +425,17 @@ def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> Pe
                     s = label_score(model, theta, [], sel[:300], tol[:300], views, config.top_k)
                     fits[model.label], scores[model.label] = theta, s
                 else:
-                    theta, hyp, agreement = fit_model(model, sel, tol, views, config.n_yaw, config.top_k, outline, cloud,
-                                                      give_up=config.give_up * config.min_score, method=config.refine)
-                    fits[model.label] = theta
-                    if agreement is None:  # not this object: the search's own scores say how far off
-                        scores[model.label] = float(np.sort(hyp)[::-1][:config.top_k].mean())
-                    else:
-                        scores[model.label] = label_score(model, theta, hyp, sel[:300], tol[:300], views,
-                                                          config.top_k) * agreement
+                    start = prior.get(model.label)
+                    if start is not None and not _within(start, seg_lo, seg_hi):
+                        start = None
+                    for start in ((start, None) if start is not None else (None,)):
+                        fits[model.label], scores[model.label] = _fit_and_score(model, sel, tol, views, outline, cloud,
+                                                                                config, start)
+                        if scores[model.label] >= _threshold(model, config):
+                            break  # tracked (or found) well enough; else the global search decides
             _prefer_compact_plate(scores, plates)
             best = max(scores, key=scores.get) if scores else None
-            if best is not None and scores[best] >= (config.fixture_min_score if MODELS[best].kind == "fixture"
-                                                     else config.min_score):
+            if best is not None and scores[best] >= _threshold(MODELS[best], config):
                 found.append((best, fits[best], scores[best], npix, scores, (sel, tol)))
                 if MODELS[best].kind == "obstacle":
                     occluder[pv, pu] = 1
@@ -440,7 +446,8 @@ def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> Pe
     rest += [(sel, tol, npix, label, score) for label, _, score, npix, _, (sel, tol) in duplicates
              if npix >= config.min_unknown_pixels]
     _mount_levers(found, views)
-    detections = [Detection(label, MODELS[label].reported_pose(theta), score, npix, MODELS[label].kind, scores)
+    detections = [Detection(label, MODELS[label].reported_pose(theta), score, npix, MODELS[label].kind, scores,
+                            np.array(theta, float))
                   for label, theta, score, npix, scores, _ in found]
     for sel, tol, npix, best, best_score in rest:
         # A fragment that a detected object explains (a shaded side face, say) is part of it, not unknown.
@@ -449,6 +456,27 @@ def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> Pe
             continue
         unknown.append(UnknownObject(np.median(sel, axis=0), np.ptp(sel, axis=0), npix, best, best_score))
     return PerceptionResult(detections, unknown, None if detections or unknown else "no object found")
+
+
+def _threshold(model: ObjectModel, config: PerceptionConfig) -> float:
+    """The label score a mask needs to be ``model``: a fixture's mask can hold what its model lacks."""
+    return config.fixture_min_score if model.kind == "fixture" else config.min_score
+
+
+def _within(theta: np.ndarray, seg_lo: np.ndarray, seg_hi: np.ndarray, margin: float = 0.03) -> bool:
+    """A tracked object's previous place lies over this mask (in x, y, give or take ``margin``)."""
+    return bool(np.all(theta[:2] >= seg_lo[:2] - margin) and np.all(theta[:2] <= seg_hi[:2] + margin))
+
+
+def _fit_and_score(model: ObjectModel, sel: np.ndarray, tol: np.ndarray, views: Views, outline, cloud,
+                   config: PerceptionConfig, start: np.ndarray | None) -> tuple[np.ndarray, float]:
+    """One model's fit to one mask (``fit.fit_model``) and its label score (``fit.label_score`` times the
+    outline's agreement; without a fit, the search's own scores say how far off it is)."""
+    theta, hyp, agreement = fit_model(model, sel, tol, views, config.n_yaw, config.top_k, outline, cloud,
+                                      give_up=config.give_up * config.min_score, method=config.refine, start=start)
+    if agreement is None:
+        return theta, float(np.sort(hyp)[::-1][:config.top_k].mean())
+    return theta, label_score(model, theta, hyp, sel[:300], tol[:300], views, config.top_k) * agreement
 
 
 def _prefer_compact_plate(scores: dict[str, float], unseen: dict[str, float], margin: float = 0.1) -> None:

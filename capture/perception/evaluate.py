@@ -55,7 +55,9 @@ _KEEP_ALIVE: list = []
 @dataclass(frozen=True)
 class EvalConfig:
     """A perception run: ``frames`` frames, a new placement (seed) every ``frames_per_seed``, the
-    obstacle moving ``steps_between`` control steps between frames; ``foreign`` adds an unknown object."""
+    obstacle moving ``steps_between`` control steps between frames; ``foreign`` adds an unknown object;
+    ``track``: each frame's fits start from the last frame's (``perceive``'s prior), with the global search
+    every ``track``-th frame of a placement, as the perception node does (0: every frame on its own)."""
 
     task: str = "pick_place"
     obstacle: str | None = "plate"
@@ -68,10 +70,11 @@ class EvalConfig:
     foreign: str | None = None
     width: int = 640
     height: int = 480
+    track: int = 0
 
     def __post_init__(self) -> None:
-        if self.frames < 1 or self.frames_per_seed < 1 or self.steps_between < 0 or self.seed < 0:
-            raise ConfigError("frames and frames_per_seed must be >= 1, steps_between and seed >= 0")
+        if self.frames < 1 or self.frames_per_seed < 1 or self.steps_between < 0 or self.seed < 0 or self.track < 0:
+            raise ConfigError("frames and frames_per_seed must be >= 1, steps_between, seed and track >= 0")
 
 
 def _visible(seg: np.ndarray, ids: list[int], min_pixels: int) -> tuple[bool, int]:
@@ -92,7 +95,8 @@ def evaluate(cfg: EvalConfig, pconfig: PerceptionConfig | None = None, min_pixel
     still found and whether they were ever given a wrong label. A scored object counts as correctly
     labelled when the detection nearest to it (within 3 cm) has its label; a miss counts as wrong. The
     foreign object's recall counts the frames where it is fully visible; a known label given to it
-    counts in every frame where it shows. ``fps`` times ``perceive`` alone."""
+    counts in every frame where it shows. ``fps`` times ``perceive`` alone (wall clock), ``cpu_ms`` its CPU time
+    a frame."""
     from twin.build import pose_matrix
     from twin.cell import Cell, CellConfig
 
@@ -108,6 +112,7 @@ def evaluate(cfg: EvalConfig, pconfig: PerceptionConfig | None = None, min_pixel
     occluded_rows: list[dict] = []  # objects less than ``min_visible`` visible behind the obstacle
     foreign_rows: list[dict] = []
     perceive_time = 0.0
+    perceive_cpu: list[float] = []  # CPU seconds of each frame's perceive
     spurious = 0  # unknown objects reported where there is none
     state = None
     foreign = None
@@ -121,9 +126,14 @@ def evaluate(cfg: EvalConfig, pconfig: PerceptionConfig | None = None, min_pixel
         frame = source.read()
         raw = source.last_raw
         boxes = robot_boxes(cell)
-        t0 = time.perf_counter()
-        result = perceive(frame, pconfig, exclude_boxes=boxes)
+        local = i % cfg.frames_per_seed
+        if not cfg.track or local % cfg.track == 0:
+            prior = {}
+        t0, c0 = time.perf_counter(), time.process_time()
+        result = perceive(frame, pconfig, exclude_boxes=boxes, prior=prior)
         perceive_time += time.perf_counter() - t0
+        perceive_cpu.append(time.process_time() - c0)
+        prior = {d.label: d.params for d in result.detections}
         ids_of = {}
         for eid, name in raw.labels.items():
             ids_of.setdefault(name, []).append(eid)
@@ -168,6 +178,10 @@ def evaluate(cfg: EvalConfig, pconfig: PerceptionConfig | None = None, min_pixel
                 foreign_rows.append({"frame": i, "unknown": found, "mislabelled": mislabelled,
                                      "fully_visible": bool(ok and fraction >= 0.95)})
     report = _report(cfg, rows, foreign_rows, perceive_time)
+    cpu_ms = np.asarray(perceive_cpu) * 1e3
+    report["track"] = cfg.track
+    report["cpu_ms"] = {"median": float(np.median(cpu_ms)), "p95": float(np.percentile(cpu_ms, 95)),
+                        "max": float(cpu_ms.max())}
     report["spurious_unknown"] = spurious
     report["occluded"] = {
         "frames": len(occluded_rows),

@@ -25,15 +25,20 @@ def open3d():
     timing, so two calls on one frame differed in the last bits (227 distinct results in 300 repeats of
     one registration); ``OMP_NUM_THREADS`` does not reach TBB. One thread keeps ``perceive`` a pure
     function and is faster on these small clouds. The limit is process-wide: it holds for every Open3D
-    call in the process."""
+    call in the process (set once: asking for it costs 0.06 ms, eight times a frame)."""
+    if _O3D:
+        return _O3D[0]
     try:
         import open3d as o3d  # noqa: PLC0415
     except ImportError as exc:
         raise DependencyNotInstalled("perception needs open3d: pip install open3d==0.20.* (and the system library "
                                      "libusb-1.0-0: apt-get install libusb-1.0-0)") from exc
-    if o3d.utility.get_max_threads() != 1:
-        o3d.utility.set_max_threads(1)
+    o3d.utility.set_max_threads(1)
+    _O3D.append(o3d)
     return o3d
+
+
+_O3D: list = []  # the module, once limited to one thread
 
 
 def point_cloud(points: np.ndarray):
@@ -541,27 +546,51 @@ def initial_hypotheses(model: ObjectModel, points: np.ndarray, eye: np.ndarray, 
     return theta
 
 
+def tracked_hypotheses(model: ObjectModel, start: np.ndarray, turn: float = 0.15) -> np.ndarray:
+    """The search of a tracked object: its previous parameters, turned by +-``turn`` rad of yaw (a part
+    turned in the gripper or pushed), and a lever with its tilt the other way (flipped since)."""
+    theta = np.repeat(np.asarray(start, float)[None], 3 if model.symmetry else 1, axis=0)
+    if model.symmetry:
+        theta[1, 3] -= turn
+        theta[2, 3] += turn
+    if "joint" in model.free:
+        flipped = theta[:1].copy()
+        flipped[0, 4] = -flipped[0, 4]
+        theta = np.concatenate([theta, flipped])
+    return theta
+
+
 def fit_model(model: ObjectModel, points: np.ndarray, point_tol: np.ndarray, views: Views,
               n_yaw: int = 12, top: int = 10, outline=None, cloud=None,
-              give_up: float = 0.0, method: str = "icp") -> tuple[np.ndarray, np.ndarray, float | None]:
+              give_up: float = 0.0, method: str = "icp",
+              start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float | None]:
     """Global yaw search (batched Gauss-Newton from a grid of hypotheses, scored against the view), then
     Open3D ICP of ``cloud`` (the mask's cloud; the points', if None) to the model from the best one, and for
     targets a last refinement along the points' own rays and on the outline's rays. Returns (parameters, scores of the search's refined
     hypotheses, outline agreement in [0, 1]: 1 without an outline). When no refined hypothesis scores
     ``give_up`` (this is not the object: the refinement cannot make it one), the search's best is returned
     with agreement None. ``method``: "icp" (Open3D) or "gauss-newton" (the constrained fit to the model's
-    distance field, which fixtures and round caps always use) for the refinement after the search."""
+    distance field, which fixtures and round caps always use) for the refinement after the search.
+    ``start``: the parameters the object had in the previous frame (a tracking prior): the search is
+    then a few hypotheses next to them, and the global one only when none of those scores ``give_up``."""
     if model.kind == "fixture":  # context objects: a coarser fit is enough
         points, point_tol = points[:300], point_tol[:300]
-    theta = initial_hypotheses(model, points, views.eye, n_yaw)
     # The points come shuffled: coarse subsets for the search, all of them for the final refinement.
-    few, few_tol = points[:100], point_tol[:100]
     some, some_tol = points[:300], point_tol[:300]
-    theta = refine(model, few, theta, 4, cutoff=0.03)
-    score, _, _ = view_scores(model, theta, few, few_tol, views)
-    order = np.argsort(-score)[:max(top, 1)]
-    theta = refine(model, points[:200], theta[order], 3, cutoff=0.01)
-    score, _, _ = view_scores(model, theta, some, some_tol, views)
+    score = None
+    if start is not None:
+        theta = refine(model, points[:200], tracked_hypotheses(model, start), 3, cutoff=0.01)
+        score, _, _ = view_scores(model, theta, some, some_tol, views)
+        if score.max() < give_up:
+            score = None
+    if score is None:
+        theta = initial_hypotheses(model, points, views.eye, n_yaw)
+        few, few_tol = points[:100], point_tol[:100]
+        theta = refine(model, few, theta, 4, cutoff=0.03)
+        score, _, _ = view_scores(model, theta, few, few_tol, views)
+        order = np.argsort(-score)[:max(top, 1)]
+        theta = refine(model, points[:200], theta[order], 3, cutoff=0.01)
+        score, _, _ = view_scores(model, theta, some, some_tol, views)
     best = int(np.argmax(score))
     if score[best] < give_up:
         return theta[best], score, None

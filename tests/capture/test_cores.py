@@ -153,6 +153,18 @@ def test_perception_core_on_plant_frames(render_available):
     assert not det.halt and "safety" not in out
     assert [i.topic.split("/", 2)[2] for i in det.header.inputs] == ["camera/color", "camera/depth",
                                                                       "camera/calibration", "tf"]
+    # The next frame is tracked from this one's fits, and says so in its inputs; every track_refresh-th
+    # frame of the episode is perceived on its own again.
+    first = det
+    det = _by(core.process(0, *frame))["perception/detections"].message
+    assert ("perception/detections", first.header.sequence) in [(i.topic.split("/", 2)[2], i.sequence)
+                                                                 for i in det.header.inputs]
+    for d in det.detections:
+        assert np.linalg.norm(from_matrix(d.pose)[:3, 3] - found[d.label][:3, 3]) < 0.001
+    for _ in range(core.config.track_refresh - 2):
+        core.process(0, *frame)
+    det = _by(core.process(0, *frame))["perception/detections"].message
+    assert len(det.header.inputs) == 4
     # A frame whose data does not match its size gives a reason, not an exception.
     bad = RawImage()
     bad.CopyFrom(frame[1][0])

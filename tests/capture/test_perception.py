@@ -350,6 +350,36 @@ def test_target_half_hidden_by_the_obstacle_is_still_found():
 
 
 @pytest.mark.render
+def test_tracked_frames_meet_the_targets_and_a_wrong_prior_is_not_believed():
+    from capture.perception.camera import SapienCameraSource
+    from capture.perception.evaluate import robot_boxes
+    from twin.cell import Cell, CellConfig
+
+    report = evaluate(EvalConfig(task="pick_place", motion="2d", frames=8, frames_per_seed=8, seed=3, steps_between=2,
+                                 track=4))
+    _assert_targets(report)
+    assert report["track"] == 4 and report["spurious_unknown"] == 0
+    cell = Cell(CellConfig(task="pick_place", obstacle="plate", render=True))
+    state = cell.reset(4)
+    frame = SapienCameraSource(cell, DepthNoise(), seed=2).read()
+    boxes = robot_boxes(cell)
+    alone = perceive(frame, PerceptionConfig(), exclude_boxes=boxes)
+    target = alone.by_label(cell.task.target_label)
+    assert np.linalg.norm(target.pose[:3, 3] - state.target_pose[:3, 3]) < 0.003
+    tracked = perceive(frame, PerceptionConfig(), exclude_boxes=boxes, prior={d.label: d.params for d in alone.detections})
+    assert np.linalg.norm(tracked.by_label(target.label).pose[:3, 3] - target.pose[:3, 3]) < 0.001
+    # A prior 2.5 cm and 0.7 rad off (over the mask, but far from the object's pose): not the result.
+    wrong = target.params.copy()
+    wrong[:2] += 0.025 / np.sqrt(2)
+    wrong[3] += 0.7
+    misled = perceive(frame, PerceptionConfig(), exclude_boxes=boxes, prior={target.label: wrong})
+    found = misled.by_label(target.label)
+    assert found is not None and np.linalg.norm(found.pose[:3, 3] - state.target_pose[:3, 3]) < 0.003
+    assert orientation_error_deg(found.pose[:3, :3], state.target_pose[:3, :3], MODELS[target.label].symmetry) < 2.0
+    assert [d.label for d in misled.detections] == [d.label for d in alone.detections] and not misled.unknown
+
+
+@pytest.mark.render
 def test_perceive_verb_prints_the_json_report(capsys):
     from capture.perception.cli import add_perceive_parser
 

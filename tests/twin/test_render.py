@@ -52,6 +52,35 @@ def test_obstacle_is_segmented(frame_and_state):
     assert {"obstacle", "table"} <= names
 
 
+def test_the_cells_shaders_give_the_pictures_of_sapiens_default_ones(frame_and_state):
+    """twin/shaders/fast is SAPIEN's forward pipeline made to give what the deferred default gives; a
+    second camera with the default shaders at the same place must see the same frame."""
+    import sapien
+
+    _, _, cell = frame_and_state
+    default = sapien.render.RenderCameraComponent(cell.camera.width, cell.camera.height)
+    default.set_fovy(cell.camera.fovy, compute_x=True)
+    default.near, default.far = cell.camera.near, cell.camera.far
+    mount = sapien.Entity()
+    mount.add_component(default)
+    cell.scene.add_entity(mount)
+    mount.set_pose(cell.camera.entity.pose)
+    cell.scene.update_render()
+    pictures = {}
+    for cam in (cell.camera, default):
+        cam.take_picture()
+        pictures[cam is default] = [cam.get_picture(n) for n in ("Color", "Position", "Segmentation")]
+    (fast_c, fast_p, fast_s), (ref_c, ref_p, ref_s) = pictures[False], pictures[True]
+    cell.scene.remove_entity(mount)
+    np.testing.assert_array_equal(fast_s[..., 1], ref_s[..., 1])
+    np.testing.assert_array_equal(fast_p[..., 3] < 1, ref_p[..., 3] < 1)
+    hit = ref_p[..., 3] < 1
+    assert np.abs(fast_p[..., :3] - ref_p[..., :3])[hit].max() < 1e-5
+    grey = np.abs(fast_c[..., :3] - ref_c[..., :3]).max(axis=-1) * 255
+    assert (grey > 0.5).mean() < 1e-3  # at most a few silhouette pixels differ
+    assert np.median(ref_c[..., :3]) > 0.1  # and the frame is not black
+
+
 def test_physics_only_needs_no_vulkan_and_rendering_says_what_to_install():
     code = (
         "from twin import Cell, CellConfig\n"
