@@ -23,8 +23,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from capture.session import SessionConfig, run_session  # noqa: E402
 
 TASKS = ("pick_place", "drawer_open", "light_switch", "button_press", "cube_push")
-PAPER_TABLE4 = {  # (task, motion) -> success out of 30, from the paper's Table 4 (Pick and Place quoted in the issue)
-    ("pick_place", "1d"): 27, ("pick_place", "2d"): 26,
+PAPER_TABLE4 = {  # (task, motion) -> success out of 30, the paper's Table 4 (its real cell)
+    ("pick_place", "1d"): 27, ("pick_place", "2d"): 26, ("drawer_open", "1d"): 29, ("drawer_open", "2d"): 29,
+    ("light_switch", "1d"): 29, ("light_switch", "2d"): 27, ("button_press", "1d"): 28, ("button_press", "2d"): 28,
+    ("cube_push", "1d"): 30, ("cube_push", "2d"): 29,
 }
 
 

@@ -425,10 +425,10 @@ def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes,
                     s = label_score(model, theta, [], sel[:300], tol[:300], views, config.top_k)
                     fits[model.label], scores[model.label] = theta, s
                 else:
-                    start = prior.get(model.label)
-                    if start is not None and not _within(start, seg_lo, seg_hi):
-                        start = None
-                    for start in ((start, None) if start is not None else (None,)):
+                    tracked = prior.get(model.label)
+                    if tracked is not None and not _within(tracked, seg_lo, seg_hi):
+                        tracked = None
+                    for start in ((tracked, None) if tracked is not None else (None,)):
                         fits[model.label], scores[model.label] = _fit_and_score(model, sel, tol, views, outline, cloud,
                                                                                 config, start)
                         if scores[model.label] >= _threshold(model, config):
