@@ -86,7 +86,7 @@ class PerceptionCore:
         result, poses = self._perceive(c, d, k, f, prior)
         n = self.seq.next("perception/detections")
         self._frames += 1
-        self._prior = {d.label: d.params for d in result.detections if d.params is not None}
+        self._prior = result.fits()
         self._prior_seq = n
         events = self._safety_events(result, t, episode, [(self.key("perception/detections"), n)])
         detections = detections_message(result, header(n, t, episode, inputs), c_seq)

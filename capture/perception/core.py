@@ -138,6 +138,10 @@ class PerceptionResult:
     unknown: list[UnknownObject]
     reason: str | None = None
 
+    def fits(self) -> dict[str, np.ndarray]:
+        """label -> the fit's parameters of each detection: the ``prior`` that tracks them into the next frame."""
+        return {d.label: d.params for d in self.detections if d.params is not None}
+
     def by_label(self, label: str) -> Detection | None:
         """The detection of ``label``, or None."""
         found = [d for d in self.detections if d.label == label]

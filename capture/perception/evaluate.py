@@ -133,7 +133,7 @@ def evaluate(cfg: EvalConfig, pconfig: PerceptionConfig | None = None, min_pixel
         result = perceive(frame, pconfig, exclude_boxes=boxes, prior=prior)
         perceive_time += time.perf_counter() - t0
         perceive_cpu.append(time.process_time() - c0)
-        prior = {d.label: d.params for d in result.detections}
+        prior = result.fits()
         ids_of = {}
         for eid, name in raw.labels.items():
             ids_of.setdefault(name, []).append(eid)

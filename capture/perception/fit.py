@@ -6,6 +6,7 @@ its top face."""
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -19,6 +20,7 @@ __all__ = ["model_sdf", "refine", "view_scores", "fit_model", "model_sdf_jac", "
            "point_cloud", "model_cloud", "icp_refine"]
 
 
+@functools.cache
 def open3d():
     """The open3d module (imported on first use: it takes a while to load), limited to one thread. Open3D
     0.20 sums ICP's normal equations with a TBB ``parallel_reduce`` whose split depends on the threads'
@@ -26,19 +28,13 @@ def open3d():
     one registration); ``OMP_NUM_THREADS`` does not reach TBB. One thread keeps ``perceive`` a pure
     function and is faster on these small clouds. The limit is process-wide: it holds for every Open3D
     call in the process (set once: asking for it costs 0.06 ms, eight times a frame)."""
-    if _O3D:
-        return _O3D[0]
     try:
         import open3d as o3d  # noqa: PLC0415
     except ImportError as exc:
         raise DependencyNotInstalled("perception needs open3d: pip install open3d==0.20.* (and the system library "
                                      "libusb-1.0-0: apt-get install libusb-1.0-0)") from exc
     o3d.utility.set_max_threads(1)
-    _O3D.append(o3d)
     return o3d
-
-
-_O3D: list = []  # the module, once limited to one thread
 
 
 def point_cloud(points: np.ndarray):
@@ -572,18 +568,16 @@ def fit_model(model: ObjectModel, points: np.ndarray, point_tol: np.ndarray, vie
     with agreement None. ``method``: "icp" (Open3D) or "gauss-newton" (the constrained fit to the model's
     distance field, which fixtures and round caps always use) for the refinement after the search.
     ``start``: the parameters the object had in the previous frame (a tracking prior): the search is
-    then a few hypotheses next to them, and the global one only when none of those scores ``give_up``."""
+    then only a few hypotheses next to them, and when none of those scores ``give_up`` the result says so
+    (agreement None) for the caller to run the global search."""
     if model.kind == "fixture":  # context objects: a coarser fit is enough
         points, point_tol = points[:300], point_tol[:300]
     # The points come shuffled: coarse subsets for the search, all of them for the final refinement.
     some, some_tol = points[:300], point_tol[:300]
-    score = None
     if start is not None:
         theta = refine(model, points[:200], tracked_hypotheses(model, start), 3, cutoff=0.01)
         score, _, _ = view_scores(model, theta, some, some_tol, views)
-        if score.max() < give_up:
-            score = None
-    if score is None:
+    else:
         theta = initial_hypotheses(model, points, views.eye, n_yaw)
         few, few_tol = points[:100], point_tol[:100]
         theta = refine(model, few, theta, 4, cutoff=0.03)

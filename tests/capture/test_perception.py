@@ -366,7 +366,7 @@ def test_tracked_frames_meet_the_targets_and_a_wrong_prior_is_not_believed():
     alone = perceive(frame, PerceptionConfig(), exclude_boxes=boxes)
     target = alone.by_label(cell.task.target_label)
     assert np.linalg.norm(target.pose[:3, 3] - state.target_pose[:3, 3]) < 0.003
-    tracked = perceive(frame, PerceptionConfig(), exclude_boxes=boxes, prior={d.label: d.params for d in alone.detections})
+    tracked = perceive(frame, PerceptionConfig(), exclude_boxes=boxes, prior=alone.fits())
     assert np.linalg.norm(tracked.by_label(target.label).pose[:3, 3] - target.pose[:3, 3]) < 0.001
     # A prior 2.5 cm and 0.7 rad off (over the mask, but far from the object's pose): not the result.
     wrong = target.params.copy()
