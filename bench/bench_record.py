@@ -7,7 +7,7 @@ Frames: foxglove RawImage, colour rgb8 (921,600 bytes) and depth 32FC1 (1,228,80
 scene (table gradient, a moving plate, a few boxes, sensor noise of a few counts / millimetres) so
 that zstd sees data about as compressible as a render; 16 distinct pairs are cycled.
 
-Three figures on the same frames:
+Three figures on the same frames, each from a settled disk (``settle``):
 - ``mcap_writer``: mcap's own Writer in this process (zstd, its default 1 MiB chunks): the ceiling;
 - ``log_writer``: capture.logfile.LogWriter in this process (what the recorder does, without the bus);
 - ``bus``: a publisher process sends the pairs as fast as Zenoh's reliable, blocking transport takes
@@ -181,6 +181,16 @@ def bench_bus(pairs: int, out: Path, cell: str = "bench") -> dict:
             "mb_per_recorder_cpu_s": summary["bytes"] / 1e6 / cpu_recorder if cpu_recorder else None}
 
 
+def settle(folder: Path, keep: bool) -> None:
+    """Each measurement starts from the same state of the disk: the last one's log removed (unless kept)
+    and everything written so far on disk. Otherwise a measurement pays for its predecessor's gigabytes
+    of writeback, and the bus, measured last, came out at half its speed (about 200 against 390 MB/s)."""
+    if not keep:
+        for old in folder.glob("*.mcap"):
+            old.unlink()
+    os.sync()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--pairs", type=int, default=300, help="colour+depth pairs per measurement (default 300, 645 MB)")
@@ -200,12 +210,12 @@ def main(argv: list[str] | None = None) -> int:
         folder = Path(args.keep) if args.keep else Path(tmp)
         folder.mkdir(parents=True, exist_ok=True)
         results = {}
-        if "mcap_writer" in only:
-            results["mcap_writer"] = bench_mcap_writer(frames, args.pairs, folder / "mcap_writer.mcap")
-        if "log_writer" in only:
-            results["log_writer"] = bench_log_writer(frames, args.pairs, folder / "log_writer.mcap")
-        if "bus" in only:
-            results["bus"] = bench_bus(args.pairs, folder / "bus.mcap")
+        runs = {"mcap_writer": lambda out: bench_mcap_writer(frames, args.pairs, out),
+                "log_writer": lambda out: bench_log_writer(frames, args.pairs, out),
+                "bus": lambda out: bench_bus(args.pairs, out)}
+        for name in [n for n in runs if n in only]:
+            settle(folder, keep=bool(args.keep))
+            results[name] = runs[name](folder / f"{name}.mcap")
     report = {"pairs": args.pairs, "pair_mb": pair_mb, "goal_mb_per_s": GOAL_MB_S, "cpus": os.cpu_count(),
               **{k: {n: round(v, 3) if isinstance(v, float) else v for n, v in r.items()} for k, r in results.items()}}
     if args.json:

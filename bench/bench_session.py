@@ -2,9 +2,12 @@
 recording throughput, and the latency from a camera frame to the planner's command.
 
 Latency: for each camera frame, the first robot command whose provenance reaches it (command → twin
-state → detections → frame); the command's log time minus the frame's, both stamped by the recorder's
-clock as they arrived, and the stages in between. Records a fresh realtime session (20 Hz, 12 Hz
-640×480 RGB-D, images recorded) of at least ``--seconds`` unless given a log::
+state → the obstacle's detections, in realtime, or the frame's detections → frame): the command's
+publish time minus the frame's (when the first of its images was put on the bus), both from the
+publishers' clocks (each sample's attachment; one machine, one clock: the recorder's receive times
+would add its own delays), and the stages in between; beside it, frame → the frame's whole detections
+(targets included). Records a fresh realtime session (20 Hz, 12 Hz 640×480 RGB-D, images recorded) of
+at least ``--seconds`` unless given a log::
 
     python bench/bench_session.py                          # a session of >= 120 s of wall clock, then its figures
     python bench/bench_session.py --log session.mcap --json
@@ -27,18 +30,20 @@ from capture.messages import Detections, RobotCommand, TwinState  # noqa: E402
 
 
 def frame_latencies(log: str | Path) -> dict:
-    """Per-frame latencies (ms) and the stages between, from one log."""
+    """Per-frame latencies (ms) and the stages between, from one log: frame -> command through the
+    obstacle's detections where the twin rested on them (realtime), else through the frame's detections;
+    and frame -> the frame's whole detections."""
     times: dict[tuple[str, int], int] = {}
     twins: dict[int, TwinState] = {}
-    detections: dict[int, Detections] = {}
+    found: dict[str, dict[int, Detections]] = {"perception/detections": {}, "perception/obstacle": {}}
     commands: list[tuple[int, RobotCommand]] = []
     for m in LogReader(log).messages():
         suffix = m.topic.split("/", 2)[2]
-        times[(suffix, m.sequence)] = m.log_time
+        times[(suffix, m.sequence)] = m.publish_time
         if suffix == "twin/state":
             twins[m.sequence] = TwinState.FromString(m.data)
-        elif suffix == "perception/detections":
-            detections[m.sequence] = Detections.FromString(m.data)
+        elif suffix in found:
+            found[suffix][m.sequence] = Detections.FromString(m.data)
         elif suffix == "robot/command":
             commands.append((m.sequence, RobotCommand.FromString(m.data)))
     rows, seen = [], set()
@@ -47,24 +52,33 @@ def frame_latencies(log: str | Path) -> dict:
         twin = twins.get(twin_seq)
         if twin is None:
             continue
-        det_seq = next((i.sequence for i in twin.header.inputs if i.topic.endswith("/perception/detections")), None)
-        det = detections.get(det_seq)
+        refs = {i.topic.split("/", 2)[2]: i.sequence for i in twin.header.inputs}
+        via = "perception/obstacle" if "perception/obstacle" in refs else "perception/detections"
+        det = found[via].get(refs.get(via))
         if det is None or det.camera_sequence in seen or ("camera/color", det.camera_sequence) not in times:
             continue
         seen.add(det.camera_sequence)
-        t_frame = times[("camera/color", det.camera_sequence)]
-        rows.append({"frame_to_command": times[("robot/command", seq)] - t_frame,
-                     "perception": times[("perception/detections", det_seq)] - t_frame,
-                     "twin": times[("twin/state", twin_seq)] - times[("perception/detections", det_seq)],
+        t_frame, t_det = _frame_time(times, det.camera_sequence), times[(via, refs[via])]
+        rows.append({"frame_to_command": times[("robot/command", seq)] - t_frame, "perception": t_det - t_frame,
+                     "twin": times[("twin/state", twin_seq)] - t_det,
                      "planner": times[("robot/command", seq)] - times[("twin/state", twin_seq)]})
     if not rows:
         raise SystemExit(f"{log}: no command rests on a camera frame (was perception in the loop?)")
-    out = {"frames": len(rows)}
-    for key in rows[0]:
-        v = np.array([r[key] for r in rows]) / 1e6
+    whole = [times[("perception/detections", n)] - _frame_time(times, d.camera_sequence)
+             for n, d in found["perception/detections"].items() if ("camera/color", d.camera_sequence) in times]
+    out = {"frames": len(rows), "via": "obstacle" if found["perception/obstacle"] and any(
+        i.topic.endswith("/perception/obstacle") for t in twins.values() for i in t.header.inputs) else "detections"}
+    for key, v in [*((k, [r[k] for r in rows]) for k in rows[0]), ("frame_to_detections", whole)]:
+        v = np.array(v) / 1e6
         out[key + "_ms"] = {"p50": round(float(np.percentile(v, 50)), 2), "p99": round(float(np.percentile(v, 99)), 2),
                             "max": round(float(v.max()), 2)}
     return out
+
+
+def _frame_time(times: dict[tuple[str, int], int], camera_sequence: int) -> int:
+    """When a frame was put on the bus: the first of its images."""
+    return min(times.get((k, camera_sequence), times[("camera/color", camera_sequence)])
+               for k in ("camera/color", "camera/depth"))
 
 
 def accounting(log: str | Path) -> dict:
@@ -111,8 +125,8 @@ def main() -> int:
                   f"({session['record_mb_per_s']} MB/s)")
         print(f"messages: {a['published']} published, {a['received']} received, {a['lost']} lost, "
               f"{a['malformed']} malformed" + (f"; loss on {sorted(a['topics_with_loss'])}" if a["topics_with_loss"] else ""))
-        print(f"{result['frames']} frames, {log}")
-        for key in ("frame_to_command_ms", "perception_ms", "twin_ms", "planner_ms"):
+        print(f"{result['frames']} frames, {log}; commands rest on the frame's {result['via']} detections")
+        for key in ("frame_to_command_ms", "perception_ms", "twin_ms", "planner_ms", "frame_to_detections_ms"):
             r = result[key]
             print(f"  {key[:-3]:<18} p50 {r['p50']:7.2f} ms   p99 {r['p99']:7.2f} ms   max {r['max']:7.2f} ms")
         print("goal: frame to command p99 <= 20 ms (stretch 10 ms)")

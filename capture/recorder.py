@@ -213,13 +213,16 @@ class Recorder:
         self._recorded[key] += 1
         self._t1 = time.monotonic()
 
-    def _next(self, timeout: float):
+    def _drain_side(self) -> None:
         if self._side is not None:
             for sample in self._side.drain():
                 try:
                     self._on_node_stats(sample.payload)
                 except Exception:  # a malformed NodeStats we do not record: nothing to count it against
                     pass
+
+    def _next(self, timeout: float):
+        self._drain_side()
         return self._sub.get(timeout)
 
     def run(self, stop: threading.Event | Callable[[], bool]) -> RecordSummary:
@@ -243,7 +246,7 @@ class Recorder:
             for sub in (self._sub, self._side):
                 if sub is not None:
                     sub.close()
-            self._next(0)
+            self._drain_side()
             for sample in self._sub.drain():
                 self._handle(sample)
             return self.close()

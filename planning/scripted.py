@@ -19,6 +19,7 @@ __all__ = ["PlannerObservation", "ScriptState", "Phase", "SCRIPTS", "EXECUTE_PHA
 REACH_TOLERANCE = 0.002  # m: a contact waypoint counts as reached within 2 mm...
 REACH_ROT_TOLERANCE = 0.02  # ...and 0.02 rad
 VIA_TOLERANCE = 0.01  # m: a via point in free space (pre-grasp, lift, carry, retreat) within 1 cm
+SLOW_MIN_STEP = 0.005  # m: the shortest step of a slowing approach
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,9 @@ class Phase:
     gripper_open: bool
     wait: int = 0  # > 0: hold for this many steps instead of reaching a waypoint
     tolerance: float = REACH_TOLERANCE
+    # m: within this of the waypoint the steps shrink with what is left (to SLOW_MIN_STEP at least), so that
+    # a part pushed ahead of the fingers stops with them instead of sliding on past the goal
+    slow_within: float = 0.0
 
 
 def _up(pose: np.ndarray, dz: float) -> np.ndarray:
@@ -128,7 +132,7 @@ SCRIPTS: dict[str, tuple[Phase, ...]] = {
     "cube_push": (
         Phase("pre-touch", lambda o, a: _up(a, 0.08), False, tolerance=VIA_TOLERANCE),
         Phase("touch", lambda o, a: a, False),
-        Phase("push", lambda o, a: _at(o.goal_position, a), False),
+        Phase("push", lambda o, a: _at(o.goal_position, a), False, slow_within=0.08),
         Phase("hold", _hold, False, wait=_OPEN_WAIT),
     ),
 }
@@ -159,7 +163,8 @@ def scripted_step(task: str, state: ScriptState, obs: PlannerObservation, step_s
                   ) -> tuple[ScriptState, np.ndarray, bool, str]:
     """One control step of the scripted planner: (new state, next TCP pose, gripper open, phase name).
 
-    Advances past every waypoint already reached, then steps at most D_S toward the current one.
+    Advances past every waypoint already reached, then steps at most D_S toward the current one (less
+    within a phase's ``slow_within`` of it).
     After the last phase it holds the current pose.
     """
     try:
@@ -177,6 +182,9 @@ def scripted_step(task: str, state: ScriptState, obs: PlannerObservation, step_s
             goal = phase.target(obs, state.anchor)
             dp, dr = pose_error(obs.tcp_pose, goal)
             if dp > phase.tolerance or dr > REACH_ROT_TOLERANCE:
-                return state, cartesian_step(obs.tcp_pose, goal, step_size), phase.gripper_open, phase.name
+                step = step_size
+                if phase.slow_within and dp < phase.slow_within:
+                    step = max(step_size * dp / phase.slow_within, min(SLOW_MIN_STEP, step_size))
+                return state, cartesian_step(obs.tcp_pose, goal, step), phase.gripper_open, phase.name
         state = replace(state, phase=state.phase + 1, waited=0)
     return state, obs.tcp_pose, phases[-1].gripper_open, "done"

@@ -1,7 +1,8 @@
 """``twincell verify``: re-run the cores of a session on its log and compare every output byte for byte.
 
 Each core is fed exactly the inputs its logged outputs name in their headers (perception: the frame's
-colour, depth, calibration and tf; the twin: the robot state and the detections; the planner: the twin
+colour, depth, calibration and tf; the twin: the robot state and the detections, and in realtime the
+obstacle's detections of a newer frame; the planner: the twin
 state and the robot state), in the order its topic's sequence numbers say. The plant is re-simulated,
 physics only, from each episode's seed and the commands its logged robot states say it executed; its
 episode events (with the world), robot states, tf and true poses must come out the same. Outputs are
@@ -253,7 +254,7 @@ def _rerun_perception(log: LoggedSession, checker: _Checker, tick: Callable[[], 
     for logged in log.ordered("perception/detections"):
         tick()
         checker.guard(step, logged)
-    checker.finish(produced=("perception/poses", "safety"))
+    checker.finish(produced=("perception/obstacle", "perception/poses", "safety"))
 
 
 def _rerun_twin(log: LoggedSession, checker: _Checker, tick: Callable[[], None]) -> None:
@@ -267,7 +268,8 @@ def _rerun_twin(log: LoggedSession, checker: _Checker, tick: Callable[[], None])
         msg, refs = logged.message, log.inputs(logged.message)
         robot = log.get("robot/state", refs.get("robot/state", 0))
         det = log.get(detections, refs[detections]) if detections in refs else None
-        if robot is None or (detections in refs and det is None):
+        ahead = log.get("perception/obstacle", refs["perception/obstacle"]) if "perception/obstacle" in refs else None
+        if robot is None or (detections in refs and det is None) or ("perception/obstacle" in refs and ahead is None):
             checker.unproduced("twin/state", msg, logged)
             return
         episode = msg.header.episode
@@ -277,7 +279,8 @@ def _rerun_twin(log: LoggedSession, checker: _Checker, tick: Callable[[], None])
         if episode != core.episode:
             core.start_episode(log.starts[episode], episode)
         checker.check(core.update((robot.message, robot.raw.sequence),
-                                  (det.message, det.raw.sequence) if det is not None else None), logged)
+                                  (det.message, det.raw.sequence) if det is not None else None,
+                                  (ahead.message, ahead.raw.sequence) if ahead is not None else None), logged)
 
     for logged in log.ordered("twin/state"):
         tick()

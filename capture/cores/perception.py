@@ -9,6 +9,7 @@ the halt clears after ``clear_frames`` frames in a row without one.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,7 +19,7 @@ from capture.cores.convert import (Output, Sequencer, detections_message, header
 from capture.messages import (CameraCalibration, FrameTransforms, PosesInFrame, RawImage, SafetyEvent,
                               topic_key)
 from capture.perception.camera import CameraFrame
-from capture.perception.core import PerceptionConfig, PerceptionResult, perceive
+from capture.perception.core import PerceptionConfig, PerceptionResult, perceive_stages
 from twincell.errors import ConfigError
 
 __all__ = ["PerceptionNodeConfig", "PerceptionCore", "link_boxes"]
@@ -76,14 +77,25 @@ class PerceptionCore:
                 calib: tuple[CameraCalibration, int], tf: tuple[FrameTransforms, int]) -> list[Output]:
         """Perceive one frame; each argument is (message, its sequence). Never raises on bad input: a
         frame that cannot be used gives detections with a reason and no pose."""
+        return [o for part in self.process_stages(episode, color, depth, calib, tf) for o in part]
+
+    def process_stages(self, episode: int, color: tuple[RawImage, int], depth: tuple[RawImage, int],
+                       calib: tuple[CameraCalibration, int], tf: tuple[FrameTransforms, int]) -> Iterator[list[Output]]:
+        """``process`` in two parts, each as soon as it is known: the obstacle's detections
+        (``perception/obstacle``, what the twin needs first to keep D_ro current), then the frame's
+        detections, poses and safety events."""
         (c, c_seq), (d, d_seq), (k, k_seq), (f, f_seq) = color, depth, calib, tf
         t = c.timestamp.seconds + c.timestamp.nanos * 1e-9
         inputs = [(self.key("camera/color"), c_seq), (self.key("camera/depth"), d_seq),
                   (self.key("camera/calibration"), k_seq), (self.key("tf"), f_seq)]
         prior = self._prior if self.config.track and self._frames % self.config.track_refresh else {}
+        stages = self._perceive(c, d, k, f, prior)
+        obstacle = next(stages)  # the obstacle's fit does not track: it rests on the frame alone
+        n = self.seq.next("perception/obstacle")
+        yield [Output("perception/obstacle", detections_message(obstacle, header(n, t, episode, inputs), c_seq), n)]
+        result = next(stages)
         if prior:  # this frame's detections rest on the last ones too
             inputs.append((self.key("perception/detections"), self._prior_seq))
-        result, poses = self._perceive(c, d, k, f, prior)
         n = self.seq.next("perception/detections")
         self._frames += 1
         self._prior = result.fits()
@@ -91,9 +103,8 @@ class PerceptionCore:
         events = self._safety_events(result, t, episode, [(self.key("perception/detections"), n)])
         detections = detections_message(result, header(n, t, episode, inputs), c_seq)
         detections.halt, detections.halt_reason = self.halted, self.reason
-        out = [Output("perception/detections", detections, n),
+        yield [Output("perception/detections", detections, n),
                Output("perception/poses", self._poses(result, t), self.seq.next("perception/poses")), *events]
-        return out
 
     def _safety_events(self, result: PerceptionResult, t: float, episode: int, detection_ref) -> list[Output]:
         """Advance the halt state on this frame's result; the events of its changes."""
@@ -114,7 +125,8 @@ class PerceptionCore:
         return out
 
     def _perceive(self, c: RawImage, d: RawImage, k: CameraCalibration, f: FrameTransforms,
-                  prior: dict[str, np.ndarray]):
+                  prior: dict[str, np.ndarray]) -> Iterator[PerceptionResult]:
+        """``perceive_stages`` on the messages: the obstacle's result, then the frame's."""
         try:
             color, depth = image_array(c), image_array(d)
             if len(k.K) != 9:
@@ -122,23 +134,22 @@ class PerceptionCore:
             poses = tf_poses(f)
             if "camera" not in poses:
                 raise ConfigError("the tf has no 'camera' frame: the camera's pose is unknown")
-        except ConfigError as exc:
-            return PerceptionResult([], [], f"bad frame: {exc}"), {}
-        key = (int(c.width), int(c.height))
-        if key not in self._configs:
-            try:
+            key = (int(c.width), int(c.height))
+            if key not in self._configs:
                 self._configs[key] = self.config.perception_config(*key)
-            except ConfigError as exc:
-                return PerceptionResult([], [], f"bad frame: {exc}"), {}
+        except ConfigError as exc:
+            yield from (PerceptionResult([], [], f"bad frame: {exc}"),) * 2
+            return
         frame = CameraFrame(color=color, depth=depth, intrinsics=np.asarray(k.K, float).reshape(3, 3),
                             camera_pose=poses["camera"])
-        result = perceive(frame, self._configs[key], exclude_boxes=link_boxes(poses, self.config.link_margin),
-                          prior=prior)
-        result = self._explain_unknown(result, poses)
+        stages = perceive_stages(frame, self._configs[key], exclude_boxes=link_boxes(poses, self.config.link_margin),
+                                 prior=prior)
+        yield next(stages)
+        result = self._explain_unknown(next(stages), poses)
         for d in result.detections:
             if d.kind != "obstacle":
                 self._last_known[d.label] = d.pose
-        return result, poses
+        yield result
 
     def _explain_unknown(self, result: PerceptionResult, poses: dict[str, np.ndarray]) -> PerceptionResult:
         """Unknown blobs that are known parts seen badly are not foreign objects: a blob at the gripper

@@ -218,22 +218,22 @@ class PlantCore:
             header=header(n, t, ep, inputs), step=s.step, joint_positions=s.qpos.tolist(),
             gripper_width=s.gripper_width, gripper_open=self._gripper_open, executed_command=executed is not None,
             camera_sequence=camera_seq, final=final), n))
-        if frame is not None:
-            h, w = frame.depth.shape
-            out.append(Output("camera/color", color_image(frame.color, t), self.seq.next("camera/color")))
-            out.append(Output("camera/depth", depth_image(frame.depth, t), self.seq.next("camera/depth")))
-            out.append(Output("camera/calibration", calibration(frame.intrinsics, w, h, t),
-                              self.seq.next("camera/calibration")))
-            self._camera_pose = frame.camera_pose
-        elif tick:  # counted, not taken (replay)
-            for suffix in ("camera/color", "camera/depth", "camera/calibration"):
-                self.seq.next(suffix)
-            self._camera_pose = camera_pose()
+        if tick:
+            self._camera_pose = frame.camera_pose if frame is not None else camera_pose()
         poses = dict(self.cell.link_poses())
         if self._camera_pose is not None:
             poses["camera"] = self._camera_pose
+        # The small messages first: perception has the frame's tf and calibration when its images arrive.
         out.append(Output("tf", transforms(poses, t), self.seq.next("tf")))
         out.append(self._truth(n))
+        if frame is not None:
+            h, w = frame.depth.shape
+            camera = [("camera/calibration", calibration(frame.intrinsics, w, h, t)),
+                      ("camera/color", color_image(frame.color, t)), ("camera/depth", depth_image(frame.depth, t))]
+            out.extend(Output(suffix, msg, self.seq.next(suffix)) for suffix, msg in camera)
+        elif tick:  # counted, not taken (replay)
+            for suffix in ("camera/color", "camera/depth", "camera/calibration"):
+                self.seq.next(suffix)
         return out
 
     def _truth(self, robot_seq: int) -> Output:

@@ -99,8 +99,11 @@ class TwinCore:
         self._held: np.ndarray | None = None  # the target's pose in the TCP frame while grabbed
         self._seen_at: float | None = None
 
-    def update(self, robot: tuple[RobotState, int], detections: tuple[Detections, int] | None) -> list[Output]:
-        """The twin state for one robot state, with the newest detections (or none yet)."""
+    def update(self, robot: tuple[RobotState, int], detections: tuple[Detections, int] | None,
+               obstacle: tuple[Detections, int] | None = None) -> list[Output]:
+        """The twin state for one robot state, with the newest detections (or none yet) and, where the
+        obstacle comes ahead of them (``perception/obstacle``, a newer frame's), its sighting: then the
+        obstacle is taken from that and the targets and the halt from ``detections``."""
         (r, r_seq) = robot
         t = r.header.stamp
         inputs = [(self.key("robot/state"), r_seq)]
@@ -118,15 +121,17 @@ class TwinCore:
                     pose = from_matrix(det.pose)
                     if self._believe(pose, tcp, carried):
                         self._target = pose
-                elif det.kind == "obstacle" and det.label == self.config.obstacle and not obstacle_seen:
-                    pose = from_matrix(det.pose)
-                    if self._obstacle_seen_at is not None and d.header.stamp > self._obstacle_seen_at:
-                        dt = d.header.stamp - self._obstacle_seen_at
-                        self._obstacle_velocity = (pose[:3, 3] - self._obstacle_seen[:3, 3]) / dt \
-                            if dt <= MAX_PREDICTION else np.zeros(3)
-                    self._obstacle_seen, self._obstacle_seen_at, obstacle_seen = pose, d.header.stamp, True
+                elif obstacle is None and not obstacle_seen:
+                    obstacle_seen = self._sight_obstacle(det, d.header.stamp)
             self._seen_at = d.header.stamp
             halt, halt_reason = d.halt, d.halt_reason
+        if obstacle is not None:
+            o, o_seq = obstacle
+            inputs.append((self.key("perception/obstacle"), o_seq))
+            for det in sorted(o.detections, key=lambda x: -x.score):
+                if not obstacle_seen:
+                    obstacle_seen = self._sight_obstacle(det, o.header.stamp)
+            self._seen_at = max(self._seen_at if self._seen_at is not None else -np.inf, o.header.stamp)
         if carried and (self.config.source != "truth" or not target_seen):
             # The part in the gripper is hidden by the fingers: it moves with the gripper.
             self._target = tcp @ self._held
@@ -148,6 +153,20 @@ class TwinCore:
             perception_age=t - self._seen_at if self._seen_at is not None else float("inf"), task_done=s.success,
             halt=halt, halt_reason=halt_reason)
         return [Output("twin/state", msg, n), Output("twin/scene", self._scene(s, t), self.seq.next("twin/scene"))]
+
+    def _sight_obstacle(self, det, at: float) -> bool:
+        """Take one detection as a sighting of the cell's obstacle, if it is one and not older than the
+        last (whose velocity it then gives)."""
+        if det.kind != "obstacle" or det.label != self.config.obstacle:
+            return False
+        if self._obstacle_seen_at is not None and at < self._obstacle_seen_at:
+            return False
+        pose = from_matrix(det.pose)
+        if self._obstacle_seen_at is not None and at > self._obstacle_seen_at:
+            dt = at - self._obstacle_seen_at
+            self._obstacle_velocity = (pose[:3, 3] - self._obstacle_seen[:3, 3]) / dt if dt <= MAX_PREDICTION else np.zeros(3)
+        self._obstacle_seen, self._obstacle_seen_at = pose, at
+        return True
 
     def _believe(self, pose: np.ndarray, tcp: np.ndarray, carried: bool) -> bool:
         """Whether to take a perceived target pose. True poses always; a perceived one neither while the

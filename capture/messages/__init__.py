@@ -46,6 +46,7 @@ TOPICS: dict[str, type[Message]] = {
     "robot/command": RobotCommand,
     "plant/truth": Detections,
     "perception/detections": Detections,
+    "perception/obstacle": Detections,
     "perception/poses": PosesInFrame,
     "safety": SafetyEvent,
     "twin/state": TwinState,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import sys
 import threading
@@ -14,7 +15,7 @@ from capture.cores.convert import Output, header
 from capture.messages import EpisodeEvent, Message, NodeStats, TopicCount
 from twincell.errors import ConfigError
 
-__all__ = ["NodeContext", "SessionSettings", "Episodes", "run_node", "log"]
+__all__ = ["NodeContext", "SessionSettings", "Episodes", "run_node", "take_priority", "log"]
 
 CLOCKS = ("lockstep", "realtime")
 
@@ -43,12 +44,15 @@ class SessionSettings:
     command_timeout: float = 30.0      # s the plant waits for a command in lockstep before it gives up
     perception_timeout: float = 30.0   # s the twin waits for a frame's detections in lockstep
     perception_lag: int = 1            # lockstep: the twin rests on the frame this many frames before the newest
+    realtime_priority: int = 10        # realtime: SCHED_FIFO priority of the frame -> command path (0: none)
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
             raise ConfigError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
         if self.perception_lag < 0:
             raise ConfigError(f"perception_lag must be 0 or more frames, got {self.perception_lag}")
+        if not 0 <= self.realtime_priority <= 99:
+            raise ConfigError(f"realtime_priority must be 0 (off) to 99 (SCHED_FIFO's range), got {self.realtime_priority}")
         if len(self.seeds) != self.episodes:
             raise ConfigError(f"{self.episodes} episodes need {self.episodes} seeds, got {len(self.seeds)}")
 
@@ -158,8 +162,27 @@ class NodeContext:
         self.bus.close()
 
 
+LATENCY_PATH = ("perception", "twin", "planner")  # the nodes between a camera frame and the command it leads to
+
+
+def take_priority(name: str, settings: SessionSettings) -> None:
+    """In a realtime session, the nodes of the frame -> command path run under SCHED_FIFO, as a robot
+    cell's control software does: on a small machine the plant's CPU rendering and the recorder's
+    compression would otherwise hold them up for tens of ms. They block on their queues between
+    messages, and Linux keeps 5% of each second for other processes whatever they do. Set before the
+    bus starts its threads, which inherit it; without the right to (CAP_SYS_NICE) the node says so and
+    runs at normal priority."""
+    if settings.clock != "realtime" or not settings.realtime_priority or name not in LATENCY_PATH:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(settings.realtime_priority))
+    except (AttributeError, OSError) as exc:
+        log(name, f"runs at normal priority: SCHED_FIFO {settings.realtime_priority} was refused ({exc})")
+
+
 def run_node(name: str, settings: SessionSettings, body) -> int:
     """Run ``body(ctx)`` with the stats and clean-up every node needs; returns the exit code."""
+    take_priority(name, settings)
     ctx = NodeContext(name, settings)
     error, code = "", 0
     try:

@@ -2,7 +2,8 @@
 period through ``capture.perception``; publishes detections, perceived poses and safety events.
 
 Frames are put together by sequence numbers, never by arrival order (topics may overtake each other on
-the bus): the robot state names its camera frame, and the plant publishes one tf per robot state.
+the bus): the robot state names its camera frame, and the plant publishes one tf per robot state. The
+obstacle's detections go out as soon as it is fitted (a few ms), before the frame's other objects.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from capture.cores.perception import PerceptionCore
 from capture.messages import CameraCalibration, EpisodeEvent, FrameTransforms, RawImage, RobotState
 from capture.nodes.base import NodeContext
 from capture.nodes.configs import perception_config
+from capture.perception.fit import open3d
 
 _TYPES = {"camera/color": RawImage, "camera/depth": RawImage, "camera/calibration": CameraCalibration,
           "tf": FrameTransforms, "robot/state": RobotState, "episode": EpisodeEvent}
@@ -19,6 +21,7 @@ _KEEP = 256  # how many unmatched parts of each kind are kept
 
 def main(ctx: NodeContext) -> None:
     core = PerceptionCore(perception_config(ctx.settings))
+    open3d()  # loaded now (a second or two), not on the first frame, which would back the next ones up
     sub = ctx.bus.subscribe(*_TYPES)
     ctx.bus.announce()
     parts: dict[str, dict[int, tuple]] = {k: {} for k in _TYPES if k != "episode"}
@@ -52,7 +55,8 @@ def main(ctx: NodeContext) -> None:
             del parts["tf"][r_seq]
             if robot.header.episode != core.episode:
                 core.start_episode(robot.header.episode)
-            ctx.publish(core.process(robot.header.episode, *have, tf))
+            for part in core.process_stages(robot.header.episode, *have, tf):
+                ctx.publish(part)  # the obstacle first, while the rest of the frame is still being fitted
         if episodes.session_over and not robots:
             return
 

@@ -3,10 +3,12 @@
 Which detections a robot state rests on is fixed, so that a lockstep session is the same whatever the
 machine's load: those of the camera frame ``perception_lag`` frames before the newest one taken (with
 lag 1 the plant renders the next frame while perception works on the last, and the pipeline uses both
-cores; lag 0 waits for the frame of the same step). In realtime (lag 0) a state goes on without its
-frame's detections after 0.2 s, with the newest it has. Inputs are matched by episode and sequence
-numbers, not by arrival order: a robot state of an episode whose start event has not arrived yet waits
-for it.
+cores; lag 0 waits for the frame of the same step). In realtime a state rests on the obstacle's
+detections of its own frame (``perception/obstacle``, which perception sends a few ms after the frame,
+before it fits the rest) and on the newest whole detections that have come by then: the obstacle moves
+by itself, the targets only when the arm moves them. It goes on without its frame's obstacle after
+0.2 s, with the newest it has. Inputs are matched by episode and sequence numbers, not by arrival
+order: a robot state of an episode whose start event has not arrived yet waits for it.
 """
 
 from __future__ import annotations
@@ -23,13 +25,17 @@ def main(ctx: NodeContext) -> None:
     s = ctx.settings
     core = TwinCore(twin_config(s))
     det_topic = core.config.detections_topic
+    fast = s.clock == "realtime" and s.source != "truth"  # the obstacle ahead of the frame's other objects
     types = {"robot/state": RobotState, det_topic: Detections, "episode": EpisodeEvent}
+    if fast:
+        types["perception/obstacle"] = Detections
     sub = ctx.bus.subscribe(*types)
     ctx.bus.announce()
     episodes = ctx.episodes
     pending: list[tuple] = []       # (robot state, sequence, arrival)
     latest = None                   # (detections, sequence) of the current episode
     by_camera: dict[int, tuple] = {}
+    obstacles: dict[int, tuple] = {}  # camera sequence -> the obstacle's detections (realtime)
     by_robot_seq: dict[int, tuple] = {}
     late = 0
     lag = s.perception_lag if s.clock == "lockstep" else 0
@@ -39,7 +45,9 @@ def main(ctx: NodeContext) -> None:
         got = ctx.receive(sub, types, 0.05)
         if got is not None:
             suffix, msg, sample = got
-            if suffix == det_topic:
+            if suffix == "perception/obstacle":
+                obstacles[msg.camera_sequence] = (msg, sample.sequence)
+            elif suffix == det_topic:
                 if msg.ground_truth:
                     by_robot_seq[msg.header.inputs[0].sequence if msg.header.inputs else 0] = (msg, sample.sequence)
                 else:
@@ -54,24 +62,31 @@ def main(ctx: NodeContext) -> None:
                     break
                 core.start_episode(episodes.starts.pop(episode), episode)
                 latest, frames = None, RestingFrame(lag)
+            obstacle = None
             if s.source == "truth":
                 wanted, det = r_seq, by_robot_seq.get(r_seq)
             else:
                 wanted = frames.wanted(robot.camera_sequence)
                 det = by_camera.get(wanted) if wanted else None
-            if det is None and wanted and time.monotonic() - since < wait:
+                if fast:
+                    obstacle = obstacles.get(wanted) if wanted else None
+                    newest = max((c for c in by_camera if c <= wanted), default=0)
+                    det = by_camera[newest] if newest else None
+            if (obstacle if fast else det) is None and wanted and time.monotonic() - since < wait:
                 break  # not here yet: wait for it (in order)
-            if det is None and wanted:
+            if (obstacle if fast else det) is None and wanted:
                 late += 1
                 if late == 1 or late % 100 == 0:
                     log(ctx.name, f"{late} robot state(s) went on without the detections they rest on")
             pending.pop(0)
-            ctx.publish(core.update((robot, r_seq), det if det is not None else latest))
+            ctx.publish(core.update((robot, r_seq), det if det is not None else latest, obstacle))
             latest = det if det is not None else latest
             if robot.final:
                 episodes.finished.add(episode)
             by_robot_seq.pop(r_seq, None)
-            for cam in [c for c in by_camera if c < wanted]:
+            for cam in [c for c in by_camera if c < (newest if fast else wanted)]:
                 del by_camera[cam]
+            for cam in [c for c in obstacles if c < wanted]:
+                del obstacles[cam]
         if episodes.session_over:
             return

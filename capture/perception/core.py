@@ -19,7 +19,7 @@ into one mask, and the hidden part of the model counts neither for nor against i
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 
 import cv2
@@ -31,7 +31,8 @@ from capture.perception.fit import (Views, fit_model, fit_plate, label_score, mo
 from capture.perception.models import MODELS, ObjectModel
 from twincell.errors import ConfigError
 
-__all__ = ["PerceptionConfig", "Detection", "UnknownObject", "PerceptionResult", "perceive", "COLOR_CLASSES",
+__all__ = ["PerceptionConfig", "Detection", "UnknownObject", "PerceptionResult", "perceive", "perceive_stages",
+           "COLOR_CLASSES",
            "color_classes"]
 
 REFINE_METHODS = ("icp", "gauss-newton")
@@ -334,13 +335,30 @@ def perceive(frame: CameraFrame, config: PerceptionConfig = PerceptionConfig(),
     search, which it falls back to when the tracked fit does not score ``min_score``); the result is a
     function of (frame, config, boxes, prior). Never raises on bad input: an unusable frame gives no
     detection and ``reason`` says why."""
+    *_, result = perceive_stages(frame, config, exclude_boxes, prior)
+    return result
+
+
+def perceive_stages(frame: CameraFrame, config: PerceptionConfig = PerceptionConfig(),
+                    exclude_boxes=None, prior: Mapping[str, np.ndarray] | None = None) -> Iterator[PerceptionResult]:
+    """``perceive`` in two results, as soon as each is known: first the obstacle alone (its detection, no
+    unknown objects: a few ms, what a planner needs first to stay clear of it), then the whole frame,
+    which is ``perceive``'s result (the obstacle in it is the same). The obstacle is fitted before
+    anything else anyway: where it passes in front of an object, the object's pieces either side of it
+    are joined through its pixels. Always yields exactly two results; an unusable frame gives the same
+    result with its ``reason`` twice."""
     why = _check(frame, config)
     if why is not None:
-        return PerceptionResult([], [], why)
+        yield from (PerceptionResult([], [], why),) * 2
+        return
+    stages, made = _perceive(frame, config, exclude_boxes, prior or {}), 0
     try:
-        return _perceive(frame, config, exclude_boxes, prior or {})
+        for result in stages:
+            made += 1
+            yield result
     except (np.linalg.LinAlgError, FloatingPointError, cv2.error) as exc:  # degenerate numerics: no result
-        return PerceptionResult([], [], f"perception failed on this frame: {type(exc).__name__}: {exc}")
+        failed = PerceptionResult([], [], f"perception failed on this frame: {type(exc).__name__}: {exc}")
+        yield from (failed,) * (2 - made)
 
 
 def _cloud(points: np.ndarray, config: PerceptionConfig) -> tuple[np.ndarray, object]:
@@ -357,25 +375,49 @@ def _cloud(points: np.ndarray, config: PerceptionConfig) -> tuple[np.ndarray, ob
 
 
 def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes,
-              prior: Mapping[str, np.ndarray]) -> PerceptionResult:
+              prior: Mapping[str, np.ndarray]) -> Iterator[PerceptionResult]:
+    """Stages 1-4; yields the obstacle's result once the white masks are fitted, then the frame's."""
     scene = _masks(frame, config, exclude_boxes)
     if isinstance(scene, str):
-        return PerceptionResult([], [], scene)
-    views, pose = scene.views, scene.views.pose
-    ox, oy = scene.roi
-    models = [MODELS[name] for name in config.objects]
-    found: list[tuple] = []   # (label, parameters, score, pixels, all scores, (points, tolerances))
-    rest: list[tuple] = []    # masks no model explains
-    unknown: list[UnknownObject] = []
-    occluder = np.zeros(scene.keep.shape, np.uint8)  # the obstacle's pixels, once it is found
-    kernel3 = np.ones((3, 3), np.uint8)
+        yield from (PerceptionResult([], [], scene),) * 2
+        return
+    work = _Fitting(scene, config, prior)
     # The obstacle (white) first: where it passes in front of an object, the object's visible pieces on
     # either side of it are joined through its pixels into one mask.
-    for cname in ("white", *[c for c in COLOR_CLASSES if c != "white"]):
+    work.fit_class("white")
+    obstacles = [f for f in _one_per_label(work.found)[0] if MODELS[f[0]].kind == "obstacle"]
+    yield PerceptionResult(_detections(obstacles), [], None if obstacles else "no obstacle found")
+    for cname in COLOR_CLASSES:
+        if cname != "white":
+            work.fit_class(cname)
+    yield work.result()
+
+
+def _detections(found: list[tuple]) -> list[Detection]:
+    return [Detection(label, MODELS[label].reported_pose(theta), score, npix, MODELS[label].kind, scores,
+                      np.array(theta, float))
+            for label, theta, score, npix, scores, _ in found]
+
+
+class _Fitting:
+    """Stages 2-4 over one frame's masks, a colour class at a time: what is found so far (``found``: label,
+    parameters, score, pixels, all scores, (points, tolerances)), the masks no model explains, and the
+    obstacle's pixels once it is found."""
+
+    def __init__(self, scene: _Scene, config: PerceptionConfig, prior: Mapping[str, np.ndarray]) -> None:
+        self.scene, self.config, self.prior = scene, config, prior
+        self.models = [MODELS[name] for name in config.objects]
+        self.found: list[tuple] = []
+        self.rest: list[tuple] = []
+        self.occluder = np.zeros(scene.keep.shape, np.uint8)
+
+    def fit_class(self, cname: str) -> None:
+        """Fit every connected mask of one colour class."""
+        scene, config, occluder = self.scene, self.config, self.occluder
         cid = CLASS_ID[cname]
         mask = (scene.candidate & (scene.classes == cid)).view(np.uint8)
         if not mask.any():
-            continue
+            return
         bridged = mask | occluder if cname != "white" and occluder.any() else mask
         bx, by, bw, bh = cv2.boundingRect(bridged)  # the class's pixels: labelled on their own box
         count, labels, stats, _ = cv2.connectedComponentsWithStats(bridged[by:by + bh, bx:bx + bw], connectivity=8)
@@ -388,78 +430,94 @@ def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes,
             sub = (labels[y - by:y - by + h, x - bx:x - bx + w] == comp)
             if bridged is not mask:
                 sub &= mask[y:y + h, x:x + w].view(bool)
-            pv, pu = np.nonzero(sub)
-            npix = len(pv)
-            if npix < config.min_pixels:
+            self._fit_mask(cname, sub, x, y)
+
+    def _fit_mask(self, cname: str, sub: np.ndarray, x: int, y: int) -> None:
+        """One mask (``sub`` on its bounding box at (x, y) in the crop): every model that could be it."""
+        scene, config = self.scene, self.config
+        views, pose = scene.views, scene.views.pose
+        ox, oy = scene.roi
+        pv, pu = np.nonzero(sub)
+        npix = len(pv)
+        if npix < config.min_pixels:
+            return
+        pv, pu = pv + y, pu + x
+        has = scene.valid[pv, pu]
+        pv_d, pu_d = pv[has], pu[has]
+        if len(pv_d) < 20:
+            return
+        stride = int(np.sqrt(len(pv_d) / (3 * config.max_points))) if config.voxel > 0 else 0
+        if stride > 1:  # a big mask: every stride-th pixel each way is still several per voxel
+            on_grid = (pv_d % stride == 0) & (pu_d % stride == 0)
+            pv_d, pu_d = pv_d[on_grid], pu_d[on_grid]
+        pts = scene.depth[pv_d, pu_d, None].astype(np.float64) * scene.rays[pv_d, pu_d] + pose[:3, 3]
+        sel, cloud = _cloud(pts, config)
+        if len(sel) < 20:
+            return
+        tol = views.tol((sel - pose[:3, 3]) @ pose[:3, :3][:, 2])
+        outline = False  # the outline's rays, made for the first target model tried (plates do without)
+        scores: dict[str, float] = {}
+        fits: dict[str, np.ndarray] = {}
+        plates: dict[str, float] = {}  # unseen length of each plate model
+        seg_lo, seg_hi = np.percentile(sel[:300], [3, 97], axis=0)
+        plate = None
+        for model in self.models:
+            if cname not in model.colors or not _could_be(model, seg_lo, seg_hi):
                 continue
-            pv, pu = pv + y, pu + x
-            has = scene.valid[pv, pu]
-            pv_d, pu_d = pv[has], pu[has]
-            if len(pv_d) < 20:
-                continue
-            stride = int(np.sqrt(len(pv_d) / (3 * config.max_points))) if config.voxel > 0 else 0
-            if stride > 1:  # a big mask: every stride-th pixel each way is still several per voxel
-                on_grid = (pv_d % stride == 0) & (pu_d % stride == 0)
-                pv_d, pu_d = pv_d[on_grid], pu_d[on_grid]
-            pts = scene.depth[pv_d, pu_d, None].astype(np.float64) * scene.rays[pv_d, pu_d] + pose[:3, 3]
-            sel, cloud = _cloud(pts, config)
-            if len(sel) < 20:
-                continue
-            tol = views.tol((sel - pose[:3, 3]) @ pose[:3, :3][:, 2])
-            outline = _outline(sub, (x, y), scene, config) if config.silhouette else None
-            scores: dict[str, float] = {}
-            fits: dict[str, np.ndarray] = {}
-            plates: dict[str, float] = {}  # unseen length of each plate model
-            seg_lo, seg_hi = np.percentile(sel[:300], [3, 97], axis=0)
-            plate = None
-            for model in models:
-                if cname not in model.colors or not _could_be(model, seg_lo, seg_hi):
-                    continue
-                if model.kind == "obstacle":
+            if model.kind == "obstacle":
+                if plate is None:
+                    m = sub.view(np.uint8)
+                    border = m & (1 - cv2.erode(m, _KERNEL3, borderType=cv2.BORDER_CONSTANT, borderValue=0))
+                    bv, bu = np.nonzero(border)
+                    plate = plate_view(np.column_stack([bu + x + ox, bv + y + oy]).astype(float), sel, views)
                     if plate is None:
-                        border = sub.view(np.uint8) & (1 - cv2.erode(sub.view(np.uint8), kernel3, borderType=cv2.BORDER_CONSTANT, borderValue=0))
-                        bv, bu = np.nonzero(border)
-                        plate = plate_view(np.column_stack([bu + x + ox, bv + y + oy]).astype(float), sel, views)
-                        if plate is None:
-                            plate = False
-                    fit = fit_plate(model, plate or None)
-                    if fit is None:
-                        continue
-                    theta, _, plates[model.label] = fit
-                    s = label_score(model, theta, [], sel[:300], tol[:300], views, config.top_k)
-                    fits[model.label], scores[model.label] = theta, s
-                else:
-                    tracked = prior.get(model.label)
-                    if tracked is not None and not _within(tracked, seg_lo, seg_hi):
-                        tracked = None
-                    for start in ((tracked, None) if tracked is not None else (None,)):
-                        fits[model.label], scores[model.label] = _fit_and_score(model, sel, tol, views, outline, cloud,
-                                                                                config, start)
-                        if scores[model.label] >= _threshold(model, config):
-                            break  # tracked (or found) well enough; else the global search decides
-            _prefer_compact_plate(scores, plates)
-            best = max(scores, key=scores.get) if scores else None
-            if best is not None and scores[best] >= _threshold(MODELS[best], config):
-                found.append((best, fits[best], scores[best], npix, scores, (sel, tol)))
-                if MODELS[best].kind == "obstacle":
-                    occluder[pv, pu] = 1
-                    occluder = cv2.dilate(occluder, np.ones((5, 5), np.uint8))
-            elif npix >= config.min_unknown_pixels:
-                rest.append((sel, tol, npix, best, scores.get(best, 0.0) if best else 0.0))
-    found, duplicates = _one_per_label(found)
-    rest += [(sel, tol, npix, label, score) for label, _, score, npix, _, (sel, tol) in duplicates
-             if npix >= config.min_unknown_pixels]
-    _mount_levers(found, views)
-    detections = [Detection(label, MODELS[label].reported_pose(theta), score, npix, MODELS[label].kind, scores,
-                            np.array(theta, float))
-                  for label, theta, score, npix, scores, _ in found]
-    for sel, tol, npix, best, best_score in rest:
-        # A fragment that a detected object explains (a shaded side face, say) is part of it, not unknown.
-        if any((np.abs(model_sdf(MODELS[label], sel[:300], theta[None])[0]) < tol[:300]).mean() > 0.6
-               for label, theta, *_ in found):
-            continue
-        unknown.append(UnknownObject(np.median(sel, axis=0), np.ptp(sel, axis=0), npix, best, best_score))
-    return PerceptionResult(detections, unknown, None if detections or unknown else "no object found")
+                        plate = False
+                fit = fit_plate(model, plate or None)
+                if fit is None:
+                    continue
+                theta, _, plates[model.label] = fit
+                s = label_score(model, theta, [], sel[:300], tol[:300], views, config.top_k)
+                fits[model.label], scores[model.label] = theta, s
+            else:
+                if outline is False:
+                    outline = _outline(sub, (x, y), scene, config) if config.silhouette else None
+                tracked = self.prior.get(model.label)
+                if tracked is not None and not _within(tracked, seg_lo, seg_hi):
+                    tracked = None
+                for start in ((tracked, None) if tracked is not None else (None,)):
+                    fits[model.label], scores[model.label] = _fit_and_score(model, sel, tol, views, outline, cloud,
+                                                                            config, start)
+                    if scores[model.label] >= _threshold(model, config):
+                        break  # tracked (or found) well enough; else the global search decides
+        _prefer_compact_plate(scores, plates)
+        best = max(scores, key=scores.get) if scores else None
+        if best is not None and scores[best] >= _threshold(MODELS[best], config):
+            self.found.append((best, fits[best], scores[best], npix, scores, (sel, tol)))
+            if MODELS[best].kind == "obstacle":
+                self.occluder[pv, pu] = 1
+                self.occluder = cv2.dilate(self.occluder, np.ones((5, 5), np.uint8))
+        elif npix >= config.min_unknown_pixels:
+            self.rest.append((sel, tol, npix, best, scores.get(best, 0.0) if best else 0.0))
+
+    def result(self) -> PerceptionResult:
+        """The frame's result from everything fitted: one detection per label, the unknown objects."""
+        config = self.config
+        found, duplicates = _one_per_label(self.found)
+        rest = self.rest + [(sel, tol, npix, label, score) for label, _, score, npix, _, (sel, tol) in duplicates
+                            if npix >= config.min_unknown_pixels]
+        _mount_levers(found, self.scene.views)
+        unknown: list[UnknownObject] = []
+        for sel, tol, npix, best, best_score in rest:
+            # A fragment that a detected object explains (a shaded side face, say) is part of it, not unknown.
+            if any((np.abs(model_sdf(MODELS[label], sel[:300], theta[None])[0]) < tol[:300]).mean() > 0.6
+                   for label, theta, *_ in found):
+                continue
+            unknown.append(UnknownObject(np.median(sel, axis=0), np.ptp(sel, axis=0), npix, best, best_score))
+        detections = _detections(found)
+        return PerceptionResult(detections, unknown, None if detections or unknown else "no object found")
+
+
+_KERNEL3 = np.ones((3, 3), np.uint8)
 
 
 def _threshold(model: ObjectModel, config: PerceptionConfig) -> float:

@@ -144,8 +144,14 @@ def test_perception_core_on_plant_frames(render_available):
     core = PerceptionCore()
     by = _by(plant.start_episode(0, 5))
     frame = [(by[s].message, by[s].sequence) for s in ("camera/color", "camera/depth", "camera/calibration", "tf")]
-    out = _by(core.process(0, *frame))
+    stages = list(core.process_stages(0, *frame))
+    out = _by(stages[0] + stages[1])
     det = out["perception/detections"].message
+    # The obstacle goes out first, on a message of its own that rests on the frame alone.
+    assert [o.suffix for o in stages[0]] == ["perception/obstacle"]
+    ahead = out["perception/obstacle"].message
+    assert [d.label for d in ahead.detections] == ["plate"] and ahead.camera_sequence == det.camera_sequence
+    assert ahead.detections[0] == next(d for d in det.detections if d.kind == "obstacle")
     truth = {d.label: from_matrix(d.pose) for d in by["plant/truth"].message.detections}
     found = {d.label: from_matrix(d.pose) for d in det.detections}
     for label, pose in truth.items():
@@ -198,6 +204,17 @@ def test_twin_carries_the_obstacle_forward_from_its_last_sightings():
     state = twin.update((robot, 3), None)[0].message
     assert from_matrix(state.obstacle_pose)[1, 3] == pytest.approx(0.13, abs=1e-6)
     assert state.perception_age == pytest.approx(0.2)
+    # Realtime: the obstacle ahead of the frame's other detections is the sighting; the older frame's
+    # obstacle in the detections is not, and an older sighting never replaces a newer one.
+    robot.header.stamp = 0.8
+    state = twin.update((robot, 4), (sighting(0.50, 0.11), 2), (sighting(0.70, 0.13), 7))[0].message
+    assert [(i.topic.split("/", 2)[2], i.sequence) for i in state.header.inputs] == \
+        [("robot/state", 4), ("perception/detections", 2), ("perception/obstacle", 7)]
+    assert state.obstacle_seen and from_matrix(state.obstacle_pose)[1, 3] == pytest.approx(0.14, abs=1e-6)
+    assert state.perception_age == pytest.approx(0.1)
+    robot.header.stamp = 0.9
+    state = twin.update((robot, 5), (sighting(0.60, 0.20), 3))[0].message
+    assert not state.obstacle_seen and from_matrix(state.obstacle_pose)[1, 3] == pytest.approx(0.15, abs=1e-6)
 
 
 def test_unknown_blobs_at_the_gripper_or_a_known_part_do_not_halt():

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from capture.perception import (CameraFrame, DepthNoise, PerceptionConfig, apply_depth_noise, perceive,
-                                realsense_to_frame)
+                                perceive_stages, realsense_to_frame)
 from capture.perception.evaluate import EvalConfig, evaluate, orientation_error_deg
 from capture.perception.models import MODELS, rot_z
 from twincell.errors import ConfigError
@@ -315,7 +315,7 @@ def test_foreign_object_is_unknown_never_a_known_label(task, kind):
 
 
 @pytest.mark.render
-def test_target_half_hidden_by_the_obstacle_is_still_found():
+def test_target_half_hidden_by_the_obstacle_is_still_found_and_the_obstacle_comes_first():
     import sapien
 
     from capture.perception.camera import SapienCameraSource
@@ -347,6 +347,13 @@ def test_target_half_hidden_by_the_obstacle_is_still_found():
     assert np.linalg.norm(det.pose[:3, 3] - target) < 0.005
     assert result.by_label("plate") is not None
     assert not result.unknown
+    # In two stages: the obstacle alone first (nothing else, no unknown objects), the same as the whole's.
+    obstacle, whole = perceive_stages(frame, PerceptionConfig(), exclude_boxes=robot_boxes(cell))
+    assert [d.label for d in obstacle.detections] == ["plate"] and not obstacle.unknown
+    assert obstacle.detections[0].pose.tobytes() == result.by_label("plate").pose.tobytes()
+    assert [(d.label, d.pose.tobytes()) for d in whole.detections] == [(d.label, d.pose.tobytes()) for d in result.detections]
+    bad = CameraFrame(frame.color[:, :-1], frame.depth, frame.intrinsics, frame.camera_pose)
+    assert [r.reason for r in perceive_stages(bad)] == [perceive(bad).reason] * 2 and "match" in perceive(bad).reason
 
 
 @pytest.mark.render

@@ -182,6 +182,41 @@ def test_recorded_bytes_sequences_metadata_and_counts(tmp_path):
         assert images_seen == [160] * images
 
 
+class _Backlog:
+    """A subscription whose samples are all still queued when the recorder stops: nothing arrives while
+    it runs, everything is there once it stops listening (a recorder behind a fast publisher)."""
+
+    def __init__(self, samples: list) -> None:
+        self.samples, self.closed = samples, False
+
+    def get(self, timeout=None):
+        return self.samples.pop(0) if self.closed and self.samples else None
+
+    def drain(self) -> list:
+        out, self.samples = self.samples, []
+        return out
+
+    def close(self) -> bool:
+        self.closed = True
+        return True
+
+
+def test_what_is_still_queued_when_the_recorder_stops_is_all_written(tmp_path):
+    from collections import defaultdict
+
+    from capture.bus import BusConfig, Sample, TopicCounts
+    from capture.recorder import Recorder
+
+    samples = [Sample(key("robot/state"), state_payload(i), i + 1, 1000 + i, 2000 + i) for i in range(5)]
+    bus = type("QueuedBus", (), {"config": BusConfig(cell=CELL), "counts": defaultdict(TopicCounts),
+                                 "subscribe": lambda self, *topics: _Backlog(samples), "announce": lambda self: None})()
+    for sample in samples:
+        bus.counts[sample.key].received += 1
+    summary = Recorder(RecorderConfig(output=tmp_path / "backlog.mcap"), bus).run(lambda: True)
+    assert summary.messages == 5 and summary.topics[key("robot/state")]["recorded"] == 5
+    assert [m.sequence for m in LogReader(tmp_path / "backlog.mcap").messages([key("robot/state")])] == [1, 2, 3, 4, 5]
+
+
 def test_sigkill_leaves_readable_chunks_and_recover_rebuilds(tmp_path, capsys):
     out = tmp_path / "killed.mcap"
     recorder, port = start_recorder(tmp_path, out, "--chunk-interval", "0.2")

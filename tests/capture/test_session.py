@@ -16,7 +16,7 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.reader import make_reader
 
 from capture.bus import free_port
-from capture.messages import PlannerDecision, RobotCommand, TwinState
+from capture.messages import Detections, PlannerDecision, RobotCommand, TwinState
 from capture.session import SessionConfig, run_session
 
 pytestmark = pytest.mark.slow
@@ -188,3 +188,44 @@ def test_ctrl_c_stops_the_session_cleanly_and_record_records_it_alone(tmp_path):
     # What the standalone recorder got is exactly what the session's recorder got for those messages.
     mine = {(t, m.sequence): m.data for t, m, _ in full if t.endswith("robot/state")}
     assert all(mine[(t, m.sequence)] == m.data for t, m, _ in recorded if t.endswith("robot/state"))
+
+
+def test_realtime_session_acts_on_the_obstacle_ahead_and_replays_exactly(tmp_path):
+    """``--clock realtime``: perception sends each frame's obstacle before it fits the rest, the twin rests
+    its robot states on that, the frame -> command path runs under SCHED_FIFO (where the machine allows
+    it), and ``twincell verify`` re-runs every core on the log, byte for byte."""
+    from twincell.cli import main
+
+    log = tmp_path / "rt.mcap"
+    policies = {}
+
+    def running(pids):
+        for name, pid in pids.items():
+            try:
+                policies[name] = os.sched_getscheduler(pid)
+            except OSError:
+                pass
+
+    config = SessionConfig(task="button_press", episodes=1, record=str(log), clock="realtime", max_steps=40,
+                           port=free_port(), cell="rt")
+    summary = run_session(config, progress=lambda _: None, on_running=running)
+    assert summary["failure"] is None and summary["recorder"]["lost"] == 0
+    messages = _messages(log)
+    ahead = [Detections.FromString(m.data) for topic, m, _ in messages if topic.endswith("perception/obstacle")]
+    assert ahead and all(d.kind == "obstacle" for a in ahead for d in a.detections)
+    assert sum(bool(a.detections) for a in ahead) >= len(ahead) - 1
+    twins = [TwinState.FromString(m.data) for topic, m, _ in messages if topic.endswith("twin/state")]
+    resting = [t for t in twins if any(i.topic.endswith("perception/obstacle") for i in t.header.inputs)]
+    assert len(resting) >= 0.8 * len(twins), (len(resting), len(twins))
+    if os.geteuid() == 0:
+        assert {policies.get(n) for n in ("perception", "twin", "planner")} == {os.SCHED_FIFO}, policies
+        assert policies.get("plant") == os.SCHED_OTHER
+    assert main(["verify", str(log)]) == 0
+
+
+def test_session_settings_refuse_a_priority_outside_sched_fifo():
+    from capture.nodes.base import SessionSettings
+    from twincell.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="realtime_priority"):
+        SessionSettings(realtime_priority=100)

@@ -5,8 +5,25 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 
 from capture.session import SessionConfig, run_session
+
+
+@pytest.fixture
+def chunk_middle():
+    """``middle_of_last_chunk``, for tests that damage a log."""
+    return middle_of_last_chunk
+
+
+def middle_of_last_chunk(path: Path) -> int:
+    """A byte in the middle of a log's last chunk with messages: damage there leaves every chunk before
+    it whole, wherever the recorder's chunk boundaries fell (they follow the live session's timing)."""
+    with open(path, "rb") as f:
+        chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    last = max((c for c in chunks if c.message_end_time > c.message_start_time), key=lambda c: c.chunk_start_offset)
+    assert last is not chunks[0], f"{path} needs two chunks with messages"
+    return last.chunk_start_offset + last.chunk_length // 2
 
 
 @pytest.fixture(scope="session")

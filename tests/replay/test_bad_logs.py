@@ -15,14 +15,14 @@ from twincell.cli import main
 GOLDEN = Path(__file__).resolve().parents[2] / "datasets" / "collision.mcap"
 
 
-def _bad(kind: str, directory: Path) -> Path:
+def _bad(kind: str, directory: Path, middle: int) -> Path:
     data = GOLDEN.read_bytes()
     path = directory / f"{kind}.mcap"
     if kind == "truncated":
-        path.write_bytes(data[: len(data) * 2 // 3])
+        path.write_bytes(data[:middle])
     elif kind == "flipped":
         flipped = bytearray(data)
-        flipped[len(data) // 2] ^= 0xFF
+        flipped[middle] ^= 0xFF
         path.write_bytes(bytes(flipped))
     elif kind == "not-mcap":
         path.write_bytes(b"timestamp,x,y\n0,1,2\n" * 20)
@@ -66,9 +66,9 @@ CASES = {
 
 
 @pytest.mark.parametrize("kind, verb", [(k, v) for k, (_, verbs) in CASES.items() for v in verbs])
-def test_a_bad_log_gets_one_clear_line_and_no_traceback(kind, verb, tmp_path, capsys):
+def test_a_bad_log_gets_one_clear_line_and_no_traceback(kind, verb, tmp_path, capsys, chunk_middle):
     words, codes = CASES[kind]
-    path = _bad(kind, tmp_path)
+    path = _bad(kind, tmp_path, chunk_middle(GOLDEN))  # damage in the last chunk: the ones before stay whole
     args = {"explain": ["--at", "0.02"], "view": ["-o", str(tmp_path / "out.rrd")], "verify": ["--json"],
             "whatif": ["--json"], "info": ["--json"]}[verb]
     assert main([verb, str(path), *args]) == codes[verb]
@@ -84,12 +84,12 @@ def test_a_bad_log_gets_one_clear_line_and_no_traceback(kind, verb, tmp_path, ca
     assert any(words in line and str(path) in line for line in lines), captured.err
 
 
-def test_the_catalog_marks_damaged_logs_and_lists_the_rest(tmp_path, capsys):
+def test_the_catalog_marks_damaged_logs_and_lists_the_rest(tmp_path, capsys, chunk_middle):
     import shutil
 
     shutil.copy(GOLDEN, tmp_path / "good.mcap")
-    _bad("truncated", tmp_path)
-    _bad("not-mcap", tmp_path)
+    _bad("truncated", tmp_path, chunk_middle(GOLDEN))
+    _bad("not-mcap", tmp_path, chunk_middle(GOLDEN))
     assert main(["datasets", "list", str(tmp_path), "--json"]) == 0
     captured = capsys.readouterr()
     assert "Traceback" not in captured.err

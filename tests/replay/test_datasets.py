@@ -86,12 +86,12 @@ def test_show_gives_the_episodes_and_the_manifest_entry(capsys):
     assert halt.name in capsys.readouterr().err  # the error lists the logs there
 
 
-def test_a_folder_with_damaged_logs_is_listed_tolerantly(tmp_path, capsys):
+def test_a_folder_with_damaged_logs_is_listed_tolerantly(tmp_path, capsys, chunk_middle):
     halt = next(g for g in GOLDEN if g.halt)
     whole = DATASETS / halt.file
     shutil.copy(whole, tmp_path / "whole.mcap")
     data = whole.read_bytes()
-    (tmp_path / "cut.mcap").write_bytes(data[: len(data) // 2])  # a recorder killed mid-episode
+    (tmp_path / "cut.mcap").write_bytes(data[:chunk_middle(whole)])  # a recorder killed mid-episode
     (tmp_path / "stub.mcap").write_bytes(data[:100])
     (tmp_path / "junk.mcap").write_bytes(b"not a log at all\n")
     rows = {r["name"]: r for r in catalog(tmp_path)}
