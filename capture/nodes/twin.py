@@ -72,9 +72,10 @@ def main(ctx: NodeContext) -> None:
                     obstacle = obstacles.get(wanted) if wanted else None
                     newest = max((c for c in by_camera if c <= wanted), default=0)
                     det = by_camera[newest] if newest else None
-            if (obstacle if fast else det) is None and wanted and time.monotonic() - since < wait:
+            awaited = obstacle if fast else det  # what the state waits for: its frame's obstacle, or detections
+            if awaited is None and wanted and time.monotonic() - since < wait:
                 break  # not here yet: wait for it (in order)
-            if (obstacle if fast else det) is None and wanted:
+            if awaited is None and wanted:
                 late += 1
                 if late == 1 or late % 100 == 0:
                     log(ctx.name, f"{late} robot state(s) went on without the detections they rest on")

@@ -32,12 +32,12 @@ from capture.perception.models import MODELS, ObjectModel
 from twincell.errors import ConfigError
 
 __all__ = ["PerceptionConfig", "Detection", "UnknownObject", "PerceptionResult", "perceive", "perceive_stages",
-           "COLOR_CLASSES",
-           "color_classes"]
+           "COLOR_CLASSES", "color_classes"]
 
 REFINE_METHODS = ("icp", "gauss-newton")
 COLOR_CLASSES = ("other", "red", "yellow", "blue", "brown", "dark", "white")
 CLASS_ID = {name: i for i, name in enumerate(COLOR_CLASSES)}
+_KERNEL3 = np.ones((3, 3), np.uint8)
 
 
 @dataclass(frozen=True)
@@ -515,9 +515,6 @@ class _Fitting:
             unknown.append(UnknownObject(np.median(sel, axis=0), np.ptp(sel, axis=0), npix, best, best_score))
         detections = _detections(found)
         return PerceptionResult(detections, unknown, None if detections or unknown else "no object found")
-
-
-_KERNEL3 = np.ones((3, 3), np.uint8)
 
 
 def _threshold(model: ObjectModel, config: PerceptionConfig) -> float:
