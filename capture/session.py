@@ -58,6 +58,7 @@ class SessionConfig:
     d_s: float = 0.037
     policy: str | None = None
     clock: str = "lockstep"
+    realtime_priority: int = 10          # realtime: SCHED_FIFO priority of perception, twin, planner (0: none)
     split_size_mb: float | None = None
     split_duration_s: float | None = None
     max_steps: int = 1500
@@ -178,7 +179,8 @@ def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
     settings = SessionSettings(bus=node_bus, task=config.task, obstacle=config.obstacle, motion=config.motion,
                                episodes=config.episodes, seeds=tuple(config.seeds()),
                                source="truth" if config.ground_truth else "perception", planner=planner,
-                               clock=config.clock, max_steps=config.max_steps, camera_hz=config.camera_hz,
+                               clock=config.clock, realtime_priority=config.realtime_priority,
+                               max_steps=config.max_steps, camera_hz=config.camera_hz,
                                width=config.width, height=config.height, foreign=config.foreign,
                                foreign_steps=tuple(config.foreign_steps))
     from capture.nodes.configs import plant_config

@@ -52,7 +52,8 @@ class SessionSettings:
         if self.perception_lag < 0:
             raise ConfigError(f"perception_lag must be 0 or more frames, got {self.perception_lag}")
         if not 0 <= self.realtime_priority <= 99:
-            raise ConfigError(f"realtime_priority must be 0 (off) to 99 (SCHED_FIFO's range), got {self.realtime_priority}")
+            raise ConfigError(f"realtime_priority (--realtime-priority) must be 0 (off) to 99 (SCHED_FIFO's range), "
+                              f"got {self.realtime_priority}")
         if len(self.seeds) != self.episodes:
             raise ConfigError(f"{self.episodes} episodes need {self.episodes} seeds, got {len(self.seeds)}")
 

@@ -224,9 +224,14 @@ def test_realtime_session_acts_on_the_obstacle_ahead_and_replays_exactly(tmp_pat
     assert main(["verify", str(log)]) == 0
 
 
-def test_session_settings_refuse_a_priority_outside_sched_fifo():
+def test_session_settings_refuse_a_priority_outside_sched_fifo(tmp_path):
     from capture.nodes.base import SessionSettings
     from twincell.errors import ConfigError
 
     with pytest.raises(ConfigError, match="realtime_priority"):
         SessionSettings(realtime_priority=100)
+    from twincell.cli import main
+
+    assert main(["session", "--task", "pick_place", "--clock", "realtime", "--realtime-priority", "100",
+                 "--record", str(tmp_path / "x.mcap")]) == 2
+    assert not list(tmp_path.iterdir())  # refused before anything started
