@@ -46,7 +46,7 @@ def frame_latencies(log: str | Path) -> dict:
             found[suffix][m.sequence] = Detections.FromString(m.data)
         elif suffix == "robot/command":
             commands.append((m.sequence, RobotCommand.FromString(m.data)))
-    rows, seen = [], set()
+    rows, seen, vias = [], set(), set()
     for seq, cmd in commands:
         twin_seq = next((i.sequence for i in cmd.header.inputs if i.topic.endswith("/twin/state")), None)
         twin = twins.get(twin_seq)
@@ -58,6 +58,7 @@ def frame_latencies(log: str | Path) -> dict:
         if det is None or det.camera_sequence in seen or ("camera/color", det.camera_sequence) not in times:
             continue
         seen.add(det.camera_sequence)
+        vias.add(via)
         t_frame, t_det = _frame_time(times, det.camera_sequence), times[(via, refs[via])]
         rows.append({"frame_to_command": times[("robot/command", seq)] - t_frame, "perception": t_det - t_frame,
                      "twin": times[("twin/state", twin_seq)] - t_det,
@@ -66,8 +67,7 @@ def frame_latencies(log: str | Path) -> dict:
         raise SystemExit(f"{log}: no command rests on a camera frame (was perception in the loop?)")
     whole = [times[("perception/detections", n)] - _frame_time(times, d.camera_sequence)
              for n, d in found["perception/detections"].items() if ("camera/color", d.camera_sequence) in times]
-    out = {"frames": len(rows), "via": "obstacle" if found["perception/obstacle"] and any(
-        i.topic.endswith("/perception/obstacle") for t in twins.values() for i in t.header.inputs) else "detections"}
+    out = {"frames": len(rows), "via": "obstacle" if "perception/obstacle" in vias else "detections"}
     for key, v in [*((k, [r[k] for r in rows]) for k in rows[0]), ("frame_to_detections", whole)]:
         v = np.array(v) / 1e6
         out[key + "_ms"] = {"p50": round(float(np.percentile(v, 50)), 2), "p99": round(float(np.percentile(v, 99)), 2),

@@ -2,8 +2,7 @@
 
 Each core is fed exactly the inputs its logged outputs name in their headers (perception: the frame's
 colour, depth, calibration and tf; the twin: the robot state and the detections, and in realtime the
-obstacle's detections of a newer frame; the planner: the twin
-state and the robot state), in the order its topic's sequence numbers say. The plant is re-simulated,
+obstacle's detections of a newer frame; the planner: the twin state and the robot state), in the order its topic's sequence numbers say. The plant is re-simulated,
 physics only, from each episode's seed and the commands its logged robot states say it executed; its
 episode events (with the world), robot states, tf and true poses must come out the same. Outputs are
 serialized as the bus does (deterministic protobuf) and compared with the logged bytes; a difference
@@ -267,11 +266,11 @@ def _rerun_twin(log: LoggedSession, checker: _Checker, tick: Callable[[], None])
     def step(logged: Logged) -> None:
         msg, refs = logged.message, log.inputs(logged.message)
         robot = log.get("robot/state", refs.get("robot/state", 0))
-        det = log.get(detections, refs[detections]) if detections in refs else None
-        ahead = log.get("perception/obstacle", refs["perception/obstacle"]) if "perception/obstacle" in refs else None
-        if robot is None or (detections in refs and det is None) or ("perception/obstacle" in refs and ahead is None):
+        named = {k: log.get(k, refs[k]) for k in (detections, "perception/obstacle") if k in refs}
+        if robot is None or None in named.values():
             checker.unproduced("twin/state", msg, logged)
             return
+        det, ahead = named.get(detections), named.get("perception/obstacle")
         episode = msg.header.episode
         if episode not in log.starts:  # lost with a damaged chunk: the core cannot be set up for it
             checker.unproduced("twin/state", msg, logged)
