@@ -67,7 +67,7 @@ def frame_latencies(log: str | Path) -> dict:
         raise SystemExit(f"{log}: no command rests on a camera frame (was perception in the loop?)")
     whole = [times[("perception/detections", n)] - _frame_time(times, d.camera_sequence)
              for n, d in found["perception/detections"].items() if ("camera/color", d.camera_sequence) in times]
-    out = {"frames": len(rows), "via": "obstacle" if "perception/obstacle" in vias else "detections"}
+    out = {"frames": len(rows), "via": "obstacle" if "perception/obstacle" in vias else "whole"}
     for key, v in [*((k, [r[k] for r in rows]) for k in rows[0]), ("frame_to_detections", whole)]:
         v = np.array(v) / 1e6
         out[key + "_ms"] = {"p50": round(float(np.percentile(v, 50)), 2), "p99": round(float(np.percentile(v, 99)), 2),
