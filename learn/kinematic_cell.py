@@ -154,8 +154,21 @@ class KinematicCell:
         return pivot + np.stack([r * np.sin(tilt), np.zeros_like(tilt), r * np.cos(tilt)], axis=-1)
 
     @staticmethod
-    def _behind(centre: np.ndarray) -> np.ndarray:
-        return centre + np.array([CubePush.HALF + 0.01 + 0.002, 0.0, FINGERTIP_BELOW_TCP + 0.008 - CubePush.HALF])
+    def _behind(centre: np.ndarray, side: np.ndarray | float = 1.0) -> np.ndarray:
+        """The cube's push point at its far face (``side`` +1) or its near face (-1): ``CubePush._behind``."""
+        offset = np.array([CubePush.HALF + 0.01 + 0.002, 0.0, FINGERTIP_BELOW_TCP + 0.008 - CubePush.HALF])
+        return centre + np.asarray(side, float)[..., None] * offset * [1.0, 0.0, 0.0] + offset * [0.0, 1.0, 1.0]
+
+    def _cube_side(self) -> np.ndarray:
+        """``CubePush.side`` of every cell: -1 where the cube is more than PAST beyond its goal."""
+        goal_centre = self.goal[:, 0] - (CubePush.HALF + 0.01 + 0.002)
+        return np.where(self.target[:, 0] < goal_centre - CubePush.PAST, -1.0, 1.0)
+
+    def goal_position(self) -> np.ndarray:
+        if self.task == "cube_push":
+            back = self._behind(self.goal - self._behind(np.zeros(3)), -1.0)
+            return np.where(self._cube_side()[:, None] > 0, self.goal, back)
+        return self.goal
 
     def grasp_position(self) -> np.ndarray:
         if self.task == "drawer_open":
@@ -165,7 +178,7 @@ class KinematicCell:
         if self.task == "button_press":
             return self.target + np.array([0, 0, FINGERTIP_BELOW_TCP])
         if self.task == "cube_push":
-            return self._behind(self.target)
+            return self._behind(self.target, self._cube_side())
         return self.target
 
     def grasp_yaw(self) -> np.ndarray:
@@ -237,13 +250,17 @@ class KinematicCell:
             self.value[idx] = np.where(over, depth, 0.0)
             manipulated = over & (p[:, 2] - FINGERTIP_BELOW_TCP <= self.target[idx, 2] + 1e-3)
             self.success[idx] = self.value[idx] >= ButtonPress.PRESS_FOR_SUCCESS
-        else:  # cube_push: the closed fingers (2 cm thick along x) push the cube's far face
+        else:  # cube_push: the closed fingers (2 cm thick along x) push the cube's far face or its near one
             c = self.target[idx]
             band = (np.abs(p[:, 1] - c[:, 1]) < CubePush.HALF + 0.011) & (p[:, 2] - FINGERTIP_BELOW_TCP < 2 * CubePush.HALF)
             face = p[:, 0] - 0.01 - CubePush.HALF
-            # Behind the cube before this step (a 3.7 cm step can sweep past its centre in one go).
-            touching = band & (self.prev_x[idx] > c[:, 0]) & (face <= c[:, 0] + 1e-3)
-            self.target[idx, 0] = np.where(touching, np.minimum(c[:, 0], face), c[:, 0])
+            near_face = p[:, 0] + 0.01 + CubePush.HALF
+            # Beside the face before this step (a 3.7 cm step can sweep past its centre in one go).
+            behind = band & (self.prev_x[idx] > c[:, 0]) & (face <= c[:, 0] + 1e-3)
+            before = band & (self.prev_x[idx] < c[:, 0]) & (near_face >= c[:, 0] - 1e-3)
+            touching = behind | before
+            self.target[idx, 0] = np.where(behind, np.minimum(c[:, 0], face),
+                                           np.where(before, np.maximum(c[:, 0], near_face), c[:, 0]))
             goal_centre = self.goal[idx] - self._behind(np.zeros((1, 3)))[0]
             self.success[idx] = np.linalg.norm(self.target[idx, :2] - goal_centre[:, :2], axis=1) < 0.02
             manipulated = touching
@@ -311,9 +328,10 @@ class KinematicCell:
             else:
                 d_ro = np.full(len(idx), np.inf)
             p = tcp[:, :3, 3]
-            c.tcp_pose[idx], c.grasp_pose[idx], c.goal_position[idx] = tcp, grasp, self.goal[idx]
+            goal = self.goal_position()[idx]
+            c.tcp_pose[idx], c.grasp_pose[idx], c.goal_position[idx] = tcp, grasp, goal
             c.d_ro[idx], c.d_gt[idx] = d_ro, np.linalg.norm(p - grasp[:, :3, 3], axis=1)
-            c.d_gp[idx] = np.linalg.norm(p - self.goal[idx], axis=1)
+            c.d_gp[idx] = np.linalg.norm(p - goal, axis=1)
             c.stage[idx], c.success[idx], c.collided[idx] = self.stage[idx], self.success[idx], self.collided[idx]
             c.step[idx], c.q[idx] = self.steps[idx], self.q[idx]
         return BatchState(**{k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in vars(c).items()})

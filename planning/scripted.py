@@ -14,12 +14,17 @@ import numpy as np
 
 from planning.geometry import cartesian_step, pose_error
 
-__all__ = ["PlannerObservation", "ScriptState", "Phase", "SCRIPTS", "EXECUTE_PHASE", "scripted_step", "resync"]
+__all__ = ["PlannerObservation", "ScriptState", "Phase", "SCRIPTS", "EXECUTE_PHASE", "scripted_step", "resync", "push_lost"]
 
 REACH_TOLERANCE = 0.002  # m: a contact waypoint counts as reached within 2 mm...
 REACH_ROT_TOLERANCE = 0.02  # ...and 0.02 rad
 VIA_TOLERANCE = 0.01  # m: a via point in free space (pre-grasp, lift, carry, retreat) within 1 cm
 SLOW_MIN_STEP = 0.005  # m: the shortest step of a slowing approach
+# A push task's fingers have lost the target when they are farther than PUSH_OFF_LINE off the line from
+# the target's push point to the goal (sideways or in height); they are back on it within PUSH_ON of the
+# push point.
+PUSH_OFF_LINE = 0.02
+PUSH_ON = 0.01
 
 
 @dataclass(frozen=True)
@@ -34,11 +39,13 @@ class PlannerObservation:
 @dataclass(frozen=True)
 class ScriptState:
     """Progress through a task's phases. ``anchor`` is the grasp pose seen when the script started, so
-    waypoints relative to the target's start stay fixed while the target moves."""
+    waypoints relative to the target's start stay fixed while the target moves; ``goal`` is the goal
+    position seen then (a push task's goal point moves when the face to push changes)."""
 
     phase: int = 0
     waited: int = 0
     anchor: np.ndarray | None = None
+    goal: np.ndarray | None = None  # the goal position seen with the anchor
 
 
 @dataclass(frozen=True)
@@ -141,6 +148,23 @@ SCRIPTS: dict[str, tuple[Phase, ...]] = {
 # Index of each script's first Executing phase (after the grab or the touch), for ``resync``.
 EXECUTE_PHASE = {"pick_place": 3, "drawer_open": 3, "light_switch": 3, "button_press": 2, "cube_push": 2}
 _GRASP_TASKS = ("pick_place", "drawer_open", "light_switch")
+# Tasks that push a free target ahead of the closed fingers: the policy, avoiding, can leave it behind or
+# knock it off its line, and a push resumed from there would miss it or drive it the wrong way.
+_PUSH_TASKS = ("cube_push",)
+
+
+def push_lost(obs: PlannerObservation) -> bool:
+    """Whether the fingers are off the target's push line: beside it or above it. Where along the line
+    they are does not count: trailing behind the target the push catches up, and ahead of its push point
+    is where the fingers are seen while they push a target whose sighting is a frame old."""
+    offset = obs.tcp_pose[:3, 3] - obs.grasp_pose[:3, 3]
+    heading = obs.goal_position[:2] - obs.grasp_pose[:2, 3]
+    length = float(np.linalg.norm(heading))
+    if length < 1e-6:
+        return bool(np.linalg.norm(offset) > PUSH_OFF_LINE)
+    u = np.append(heading / length, 0.0)
+    along = float(offset @ u)
+    return bool(np.linalg.norm(offset - along * u) > PUSH_OFF_LINE)
 
 
 def resync(task: str, state: ScriptState, stage: int, obs: PlannerObservation) -> ScriptState:
@@ -148,14 +172,39 @@ def resync(task: str, state: ScriptState, stage: int, obs: PlannerObservation) -
     the arm: a target grabbed meanwhile skips to the Executing phases; a target let go (or, for a
     grab task, never grabbed) sends the script back to its first phase from where the target is now. A
     script that has run out while the task is still unfinished (the target knocked off course) starts
-    again from where the target is now."""
+    again from where the target is now. A pushed target is followed by ``_resync_push``."""
     execute = EXECUTE_PHASE[task]
     if state.phase >= len(SCRIPTS[task]):
-        return ScriptState(phase=0, anchor=obs.grasp_pose.copy())
+        return _start(obs)
+    if task in _PUSH_TASKS and stage == 3:
+        return _resync_push(state, execute, obs)
     if stage == 3 and state.phase < execute:
         return ScriptState(phase=execute, anchor=state.anchor)
     if stage < 3 and state.phase >= execute and task in _GRASP_TASKS:
-        return ScriptState(phase=0, anchor=obs.grasp_pose.copy())
+        return _start(obs)
+    return state
+
+
+def _start(obs: PlannerObservation) -> ScriptState:
+    """The script from its first phase, anchored where the target is now."""
+    return ScriptState(phase=0, anchor=obs.grasp_pose.copy(), goal=obs.goal_position.copy())
+
+
+def _moved(a: np.ndarray | None, b: np.ndarray) -> bool:
+    return a is None or bool(np.linalg.norm(a - b) > PUSH_ON)
+
+
+def _resync_push(state: ScriptState, execute: int, obs: PlannerObservation) -> ScriptState:
+    """A push task's target, once touched: the push goes on while the fingers are on its line and the face
+    to push is the one it began on; otherwise the target is approached afresh from above. An approach
+    aimed where the target no longer is starts again, and one that reaches the push point pushes."""
+    face_changed = _moved(state.goal, obs.goal_position)
+    if state.phase >= execute:
+        return _start(obs) if face_changed or push_lost(obs) else state
+    if not _moved(obs.tcp_pose[:3, 3], obs.grasp_pose[:3, 3]):
+        return ScriptState(phase=execute, anchor=obs.grasp_pose.copy(), goal=obs.goal_position.copy())
+    if face_changed or _moved(state.anchor[:3, 3] if state.anchor is not None else None, obs.grasp_pose[:3, 3]):
+        return _start(obs)
     return state
 
 
@@ -172,7 +221,7 @@ def scripted_step(task: str, state: ScriptState, obs: PlannerObservation, step_s
     except KeyError:
         raise ValueError(f"no script for task {task!r}; scripted tasks: {', '.join(SCRIPTS)}") from None
     if state.anchor is None:
-        state = replace(state, anchor=obs.grasp_pose.copy())
+        state = replace(state, anchor=obs.grasp_pose.copy(), goal=obs.goal_position.copy())
     while state.phase < len(phases):
         phase = phases[state.phase]
         if phase.wait:

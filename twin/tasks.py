@@ -444,6 +444,7 @@ class CubePush(TaskFixture):
     grasp = False
     target_label = "push_cube"
     HALF, PUSH = 0.02, 0.12
+    PAST = 0.01  # m beyond the goal (toward the robot) from which the cube is pushed back
 
     def build(self) -> None:
         self.cube = self._dynamic("push_cube", lambda b: add_box(b, [self.HALF] * 3, (0.15, 0.35, 0.85), self.visual,
@@ -458,15 +459,23 @@ class CubePush(TaskFixture):
         self.goal = np.array([xy[0] - self.PUSH, xy[1], self.HALF])
         self._place_marker(self.goal_marker, self.goal)
 
-    def _behind(self, centre: np.ndarray) -> np.ndarray:
-        # Closed fingers are 2 cm thick along x; touch the cube's far face at mid-height.
-        return centre + np.array([self.HALF + 0.01 + 0.002, 0.0, FINGERTIP_BELOW_TCP + 0.008 - self.HALF])
+    def side(self) -> float:
+        """Which face the fingers push: +1 the far one, toward the robot (-x), the push the task asks for;
+        -1 the near one, back out, once the cube has gone more than PAST beyond the goal (slid on, or
+        dragged there by the avoiding arm)."""
+        return -1.0 if self.target_pose()[0, 3] < self.goal[0] - self.PAST else 1.0
+
+    def _behind(self, centre: np.ndarray, side: float) -> np.ndarray:
+        # Closed fingers are 2 cm thick along x; touch the cube's pushed face at mid-height.
+        offset = np.array([self.HALF + 0.01 + 0.002, 0.0, FINGERTIP_BELOW_TCP + 0.008 - self.HALF])
+        offset[0] *= side
+        return centre + offset
 
     def grasp_pose(self) -> np.ndarray:
-        return down_pose(self._behind(self.target_pose()[:3, 3]), 0.0)
+        return down_pose(self._behind(self.target_pose()[:3, 3], self.side()), 0.0)
 
     def goal_position(self) -> np.ndarray:
-        return self._behind(self.goal)
+        return self._behind(self.goal, self.side())
 
     def progress(self) -> float:
         return float(np.linalg.norm(self.target_pose()[:2, 3] - self.goal[:2]))

@@ -95,6 +95,27 @@ def test_kinematic_cell_is_solved_by_the_geometry_planner_without_obstacle(task)
     assert cell.success.mean() >= 0.99
 
 
+def test_kinematic_cube_gone_past_its_goal_is_pushed_back_from_its_near_face():
+    n = 20
+    cell = KinematicCell("cube_push", n, obstacle=None)
+    cell.reset(np.ones(n, bool), np.arange(n))
+    goal_centre = cell.goal[:, 0] - (cell.grasp_position()[:, 0] - cell.target[:, 0])
+    cell.target[:, 0] = goal_centre - 0.05  # slid 5 cm past the goal, toward the robot
+    s = cell.observe()
+    assert np.all(s.grasp_pose[:, 0, 3] < cell.target[:, 0])  # the push point is the near face now
+    scripts = [ScriptState() for _ in range(n)]
+    for _ in range(200):
+        s = cell.observe()
+        goals, grip = np.zeros((n, 4, 4)), np.ones(n, bool)
+        for i in range(n):
+            o = PlannerObservation(s.tcp_pose[i], s.grasp_pose[i], s.goal_position[i])
+            scripts[i] = resync("cube_push", scripts[i], s.stage[i], o)
+            scripts[i], goals[i], grip[i], _ = scripted_step("cube_push", scripts[i], o, 0.037)
+        cell.step(~cell.success, goals, grip)
+    assert cell.success.mean() >= 0.95
+    assert np.all(np.abs(cell.target[cell.success, 0] - goal_centre[cell.success]) < 0.02)
+
+
 def test_fast_vec_env_counts_cell_steps_and_reports_outcomes():
     env = FastVecEnv(EnvConfig(task="drawer_open"), num_envs=8, seed=0)
     obs = env.reset()
