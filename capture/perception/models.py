@@ -180,6 +180,9 @@ def _build_models() -> dict[str, ObjectModel]:
     m.append(ObjectModel("drawer_base", (Part("box", (0.10, 0.10, 0.04), (0, 0, 0.04), "brown"),
                                          Part("box", (0.005, 0.09, 0.03), (-0.105, 0, 0.04), "brown")),
                          ("x", "y", "yaw"), (0, 0, 0, 0, 0), 1, "fixture"))
+    # The drawer's panel on its own: pulled out 2 cm or more, it is a mask apart from the cabinet's.
+    m.append(ObjectModel("drawer_panel", (Part("box", (0.005, 0.09, 0.03), (0, 0, 0.04), "brown"),),
+                         ("x", "y", "yaw"), (0, 0, 0, 0, 0), 2, "fixture"))
     m.append(ObjectModel("switch_base", (Part("box", (0.04, 0.03, 0.01), (0, 0, 0.01), "white"),
                                          Part("box", (0.008, 0.004, 0.012), (0, -0.018, 0.03), "white"),
                                          Part("box", (0.008, 0.004, 0.012), (0, 0.018, 0.03), "white")),

@@ -357,6 +357,30 @@ def test_target_half_hidden_by_the_obstacle_is_still_found_and_the_obstacle_come
 
 
 @pytest.mark.render
+@pytest.mark.parametrize("opening", [0.0, 0.03, 0.12])
+def test_a_drawer_pulled_out_is_its_panel_not_an_unknown_object(opening):
+    """Pulled out 2 cm or more, the drawer's panel is a mask apart from its cabinet's; as an unknown
+    object it halted the arm in the middle of every pull of a session."""
+    from capture.perception.camera import SapienCameraSource
+    from capture.perception.evaluate import robot_boxes
+    from twin.build import pose_matrix
+    from twin.cell import Cell, CellConfig
+
+    cell = Cell(CellConfig(task="drawer_open", obstacle="plate", render=True))
+    state = cell.reset(1073741824)
+    cell.task.art.set_qpos(np.array([-opening]))
+    cell.step(state.qpos, True)
+    result = perceive(SapienCameraSource(cell, DepthNoise(), seed=1).read(), PerceptionConfig(),
+                      exclude_boxes=robot_boxes(cell))
+    assert not result.unknown, result.unknown
+    assert result.by_label("drawer_handle") is not None and result.by_label("drawer_base") is not None
+    panel = result.by_label("drawer_panel")
+    if opening >= 0.02:
+        true_panel = pose_matrix(cell.task.drawer_link.entity.pose) @ np.array([-0.105, 0.0, 0.04, 1.0])
+        assert panel is not None and np.linalg.norm(panel.pose[:2, 3] - true_panel[:2]) < 0.01
+
+
+@pytest.mark.render
 def test_tracked_frames_meet_the_targets_and_a_wrong_prior_is_not_believed():
     from capture.perception.camera import SapienCameraSource
     from capture.perception.evaluate import robot_boxes
