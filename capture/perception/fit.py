@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.optimize import least_squares
 
 from capture.perception.models import ObjectModel, rot_y, rot_z
 from twincell.errors import DependencyNotInstalled
@@ -647,6 +648,7 @@ class PlateView:
     eye_local: np.ndarray
     height: float
     at_border: np.ndarray
+    off_image: np.ndarray  # the outline pixels on the image border (of those ``at_border``)
 
 
 def plate_view(pixels_uv: np.ndarray, points: np.ndarray, views: Views, min_height: float = 0.05) -> PlateView | None:
@@ -679,11 +681,42 @@ def plate_view(pixels_uv: np.ndarray, points: np.ndarray, views: Views, min_heig
     r = rot_z(yaw)[:2, :2]
     centre = np.array([cx, cy])
     hgt, wid = views.depth.shape
-    at_border = (uv[:, 0] <= 1) | (uv[:, 0] >= wid - 2) | (uv[:, 1] <= 1) | (uv[:, 1] >= hgt - 2)
+    off_image = (uv[:, 0] <= 1) | (uv[:, 0] >= wid - 2) | (uv[:, 1] <= 1) | (uv[:, 1] >= hgt - 2)
+    at_border = off_image.copy()
     if views.hidden is not None:
         at_border |= views.hidden[uv[:, 1].astype(int), uv[:, 0].astype(int)]
     return PlateView(z_top, centre, r, yaw, (xy - centre) @ r, (views.eye[:2] - centre) @ r,
-                     float(views.eye[2] - z_top), at_border)
+                     float(views.eye[2] - z_top), at_border, off_image)
+
+
+_CUT_EDGE_POINTS = 64  # outline pixels a cut plate's rectangle is fitted to
+
+
+def _rectangle_distance(points: np.ndarray, half: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Distance of each point (N,2) to the outline of the rectangle of half sides ``half`` at
+    p = (x, y, yaw)."""
+    c, s = math.cos(p[2]), math.sin(p[2])
+    dx, dy = points[:, 0] - p[0], points[:, 1] - p[1]
+    qx, qy = np.abs(dx * c + dy * s), np.abs(dy * c - dx * s)
+    inside = (qx <= half[0]) & (qy <= half[1])
+    beyond = np.hypot(np.maximum(qx - half[0], 0.0), np.maximum(qy - half[1], 0.0))
+    return np.where(inside, np.minimum(half[0] - qx, half[1] - qy), beyond)
+
+
+def _fit_cut_rectangle(view: PlateView, half: np.ndarray, centre: np.ndarray, yaw: float,
+                       ) -> tuple[np.ndarray, float]:
+    """A plate cut by the image border at a slant: its outline's bounding rectangle is not the plate's, so
+    the model's rectangle (its own size) is fitted to the outline pixels on the plate's real edges alone,
+    from the first estimate (SciPy's trust-region least squares, soft L1 at 3 mm: a corner of the side
+    face may stand out). About a millisecond, on the frames where the plate leaves the image."""
+    real = np.flatnonzero(~view.at_border)
+    if len(real) < 8:
+        return centre, yaw
+    real = real[np.linspace(0, len(real) - 1, min(len(real), _CUT_EDGE_POINTS)).astype(int)]  # spread along it
+    edge = view.centre + view.local[real] @ view.r.T
+    fit = least_squares(lambda p: _rectangle_distance(edge, half, p), np.array([centre[0], centre[1], yaw]),
+                        loss="soft_l1", f_scale=0.003, x_scale=np.array([0.01, 0.01, 0.1]), max_nfev=30)
+    return fit.x[:2].copy(), float(fit.x[2])
 
 
 def fit_plate(model: ObjectModel, view: PlateView | None) -> tuple[np.ndarray, float, float] | None:
@@ -725,6 +758,8 @@ def fit_plate(model: ObjectModel, view: PlateView | None) -> tuple[np.ndarray, f
     _, swap, lo, hi, length = best
     centre = view.centre + view.r @ ((lo + hi) / 2)
     yaw = view.yaw + (math.pi / 2 if swap else 0.0)  # the model's x side along the outline's second axis
+    if cut.any() and view.off_image.mean() > 0.1:  # (a body in front cuts along its own straight outline)
+        centre, yaw = _fit_cut_rectangle(view, half, centre, yaw)
     excess = float(np.maximum(length - seen - 0.005, 0.0).sum())  # model length the camera did not see
     return (np.array([centre[0], centre[1], view.z_top - thickness / 2, yaw, 0.0]), math.exp(-excess / 0.02),
             excess)

@@ -357,6 +357,32 @@ def test_target_half_hidden_by_the_obstacle_is_still_found_and_the_obstacle_come
 
 
 @pytest.mark.render
+def test_a_plate_cut_by_the_image_border_at_a_slant_is_still_the_plate():
+    """Near the cell's far corner the plate leaves the image; its outline's bounding rectangle is then
+    not the plate's, and the plate was an unknown object (a halt) and no obstacle (a blind twin)."""
+    import sapien
+
+    from capture.perception.camera import SapienCameraSource
+    from capture.perception.evaluate import robot_boxes
+    from twin.cell import Cell, CellConfig
+
+    cell = Cell(CellConfig(task="cube_push", obstacle="plate", motion="2d", render=True))
+    state = cell.reset(1073741824)
+    where = np.array([0.52, -0.38, 0.18])
+    cell.obstacle.set_pose(sapien.Pose(where))
+    cell.step(state.qpos, True)
+    cell.obstacle.set_pose(sapien.Pose(where))
+    source = SapienCameraSource(cell, DepthNoise(), seed=0)
+    frame = source.read()
+    seg = source.last_raw.segmentation == cell.obstacle.per_scene_id
+    assert seg[-1].any() or seg[:, 0].any(), "the plate must leave the image for this test"
+    result = perceive(frame, PerceptionConfig(), exclude_boxes=robot_boxes(cell))
+    plate = result.by_label("plate")
+    assert plate is not None and not result.unknown, result
+    assert np.linalg.norm(plate.pose[:2, 3] - where[:2]) < 0.005
+
+
+@pytest.mark.render
 @pytest.mark.parametrize("opening", [0.0, 0.03, 0.12])
 def test_a_drawer_pulled_out_is_its_panel_not_an_unknown_object(opening):
     """Pulled out 2 cm or more, the drawer's panel is a mask apart from its cabinet's; as an unknown
