@@ -78,20 +78,26 @@ def test_policy_avoidance_stays_out_of_the_fixtures():
     assert not opened[0]  # the interlock keeps a held part
 
 
+def _script_cells(cell: KinematicCell, steps: int = 200) -> None:
+    """Drive every cell with the geometry planner alone for ``steps`` control steps."""
+    n = cell.n
+    scripts = [ScriptState() for _ in range(n)]
+    for _ in range(steps):
+        s = cell.observe()
+        goals, grip = np.zeros((n, 4, 4)), np.ones(n, bool)
+        for i in range(n):
+            o = PlannerObservation(s.tcp_pose[i], s.grasp_pose[i], s.goal_position[i])
+            scripts[i] = resync(cell.task, scripts[i], s.stage[i], o)
+            scripts[i], goals[i], grip[i], _ = scripted_step(cell.task, scripts[i], o, 0.037)
+        cell.step(~cell.success, goals, grip)
+
+
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_kinematic_cell_is_solved_by_the_geometry_planner_without_obstacle(task):
     n = 40
     cell = KinematicCell(task, n, obstacle=None)
     cell.reset(np.ones(n, bool), np.arange(n))
-    scripts = [ScriptState() for _ in range(n)]
-    for _ in range(200):
-        s = cell.observe()
-        goals, grip = np.zeros((n, 4, 4)), np.ones(n, bool)
-        for i in range(n):
-            o = PlannerObservation(s.tcp_pose[i], s.grasp_pose[i], s.goal_position[i])
-            scripts[i] = resync(task, scripts[i], s.stage[i], o)
-            scripts[i], goals[i], grip[i], _ = scripted_step(task, scripts[i], o, 0.037)
-        cell.step(~cell.success, goals, grip)
+    _script_cells(cell)
     assert cell.success.mean() >= 0.99
 
 
@@ -103,15 +109,7 @@ def test_kinematic_cube_gone_past_its_goal_is_pushed_back_from_its_near_face():
     cell.target[:, 0] = goal_centre - 0.05  # slid 5 cm past the goal, toward the robot
     s = cell.observe()
     assert np.all(s.grasp_pose[:, 0, 3] < cell.target[:, 0])  # the push point is the near face now
-    scripts = [ScriptState() for _ in range(n)]
-    for _ in range(200):
-        s = cell.observe()
-        goals, grip = np.zeros((n, 4, 4)), np.ones(n, bool)
-        for i in range(n):
-            o = PlannerObservation(s.tcp_pose[i], s.grasp_pose[i], s.goal_position[i])
-            scripts[i] = resync("cube_push", scripts[i], s.stage[i], o)
-            scripts[i], goals[i], grip[i], _ = scripted_step("cube_push", scripts[i], o, 0.037)
-        cell.step(~cell.success, goals, grip)
+    _script_cells(cell)
     assert cell.success.mean() >= 0.95
     assert np.all(np.abs(cell.target[cell.success, 0] - goal_centre[cell.success]) < 0.02)
 
