@@ -690,6 +690,7 @@ def plate_view(pixels_uv: np.ndarray, points: np.ndarray, views: Views, min_heig
 
 
 _CUT_EDGE_POINTS = 64  # outline pixels a cut plate's rectangle is fitted to
+_CUT_MISFIT = 0.002  # m: the first estimate's median distance to those pixels beyond which it is refitted
 
 
 def _rectangle_distance(points: np.ndarray, half: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -708,12 +709,16 @@ def _fit_cut_rectangle(view: PlateView, half: np.ndarray, centre: np.ndarray, ya
     """A plate cut by the image border at a slant: its outline's bounding rectangle is not the plate's, so
     the model's rectangle (its own size) is fitted to the outline pixels on the plate's real edges alone,
     from the first estimate (SciPy's trust-region least squares, soft L1 at 3 mm: a corner of the side
-    face may stand out). About a millisecond, on the frames where the plate leaves the image."""
+    face may stand out). Only where the first estimate misses those pixels (a cut along a side it gets
+    right, side faces corrected): about a millisecond, on the frames where the plate leaves the image."""
     real = np.flatnonzero(~view.at_border)
     if len(real) < 8:
         return centre, yaw
     real = real[np.linspace(0, len(real) - 1, min(len(real), _CUT_EDGE_POINTS)).astype(int)]  # spread along it
     edge = view.centre + view.local[real] @ view.r.T
+    first = np.array([centre[0], centre[1], yaw])
+    if np.median(_rectangle_distance(edge, half, first)) <= _CUT_MISFIT:
+        return centre, yaw  # cut along a side: the first estimate (side faces corrected) holds
     fit = least_squares(lambda p: _rectangle_distance(edge, half, p), np.array([centre[0], centre[1], yaw]),
                         loss="soft_l1", f_scale=0.003, x_scale=np.array([0.01, 0.01, 0.1]), max_nfev=30)
     return fit.x[:2].copy(), float(fit.x[2])
