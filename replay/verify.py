@@ -60,11 +60,13 @@ class Divergence:
     log_seconds: float    # s into the log (its receipt)
     kind: str
     fields: tuple[FieldDiff, ...] = ()
-    position: int = field(default=0, compare=False)
+    # (publish time in ns, place in the log): the first divergence is the first published. The log is in
+    # receive order, and a robot state can reach the recorder before the command it executed.
+    order: tuple[int, int] = field(default=(0, 0), compare=False)
 
     def to_dict(self) -> dict:
         out = dataclasses.asdict(self)
-        out.pop("position")
+        out.pop("order")
         out["fields"] = [{k: _jsonable(v) for k, v in dataclasses.asdict(f).items()} for f in self.fields]
         return out
 
@@ -110,7 +112,7 @@ class VerifyReport:
     @property
     def first_divergence(self) -> Divergence | None:
         firsts = [c.first for c in self.cores.values() if c.first is not None]
-        return min(firsts, key=lambda d: d.position) if firsts else None
+        return min(firsts, key=lambda d: d.order) if firsts else None
 
     @property
     def identical(self) -> bool:
@@ -196,9 +198,9 @@ class _Checker:
         except MalformedMessage as exc:
             bad = exc.logged
             self.result.divergent += 1
-            if self.result.first is None or bad.position < self.result.first.position:
+            if self.result.first is None or _order(bad) < self.result.first.order:
                 self.result.first = Divergence(self.name, bad.raw.topic, bad.raw.sequence, -1, 0.0,
-                                               self.log.since_start(bad), "malformed", (), bad.position)
+                                               self.log.since_start(bad), "malformed", (), _order(bad))
             return None
 
     def unproduced(self, suffix: str, message: Message, logged: Logged) -> None:
@@ -219,12 +221,16 @@ class _Checker:
 
     def _diverged(self, suffix: str, sequence: int, message: Message, at: Logged, kind: str, fields) -> None:
         self.result.divergent += 1
-        if self.result.first is None or at.position < self.result.first.position:
+        if self.result.first is None or _order(at) < self.result.first.order:
             header = getattr(message, "header", None)
             episode = int(header.episode) if header is not None and hasattr(header, "episode") else 0
             stamp = float(header.stamp) if header is not None and hasattr(header, "stamp") else _foxglove_stamp(message)
             self.result.first = Divergence(self.name, self.log.key(suffix), int(sequence), episode, stamp,
-                                           self.log.since_start(at), kind, fields, at.position)
+                                           self.log.since_start(at), kind, fields, _order(at))
+
+
+def _order(logged: Logged) -> tuple[int, int]:
+    return logged.raw.publish_time, logged.position
 
 
 def _foxglove_stamp(message: Message) -> float:

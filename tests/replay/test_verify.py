@@ -83,7 +83,7 @@ def test_a_tampered_command_is_found_where_the_plant_executed_it(session_log, tm
     executed_by = [s for s in log.ordered("robot/state") if log.inputs(s.message).get("robot/command") == victim][0]
     assert (plant.topic, plant.sequence) == (log.key("robot/state"), executed_by.raw.sequence)
     assert any(f.field.startswith("joint_positions[") for f in plant.fields)
-    assert report.first_divergence == planner  # the command came first in the log
+    assert report.first_divergence == planner  # the command was published first (the log is in receive order)
 
 
 def test_a_changed_policy_name_is_refused_in_one_line(session_log, capsys):
