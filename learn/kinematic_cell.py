@@ -159,14 +159,17 @@ class KinematicCell:
         offset = np.array([CubePush.HALF + 0.01 + 0.002, 0.0, FINGERTIP_BELOW_TCP + 0.008 - CubePush.HALF])
         return centre + np.asarray(side, float)[..., None] * offset * [1.0, 0.0, 0.0] + offset * [0.0, 1.0, 1.0]
 
+    def _goal_centre(self) -> np.ndarray:
+        """Where cube_push's cube must end: ``goal`` holds the far face's push point there."""
+        return self.goal - self._behind(np.zeros(3))
+
     def _cube_side(self) -> np.ndarray:
         """``CubePush.side`` of every cell: -1 where the cube is more than PAST beyond its goal."""
-        goal_centre = self.goal[:, 0] - (CubePush.HALF + 0.01 + 0.002)
-        return np.where(self.target[:, 0] < goal_centre - CubePush.PAST, -1.0, 1.0)
+        return np.where(self.target[:, 0] < self._goal_centre()[:, 0] - CubePush.PAST, -1.0, 1.0)
 
     def goal_position(self) -> np.ndarray:
         if self.task == "cube_push":
-            back = self._behind(self.goal - self._behind(np.zeros(3)), -1.0)
+            back = self._behind(self._goal_centre(), -1.0)
             return np.where(self._cube_side()[:, None] > 0, self.goal, back)
         return self.goal
 
@@ -261,8 +264,7 @@ class KinematicCell:
             touching = behind | before
             self.target[idx, 0] = np.where(behind, np.minimum(c[:, 0], face),
                                            np.where(before, np.maximum(c[:, 0], near_face), c[:, 0]))
-            goal_centre = self.goal[idx] - self._behind(np.zeros((1, 3)))[0]
-            self.success[idx] = np.linalg.norm(self.target[idx, :2] - goal_centre[:, :2], axis=1) < 0.02
+            self.success[idx] = np.linalg.norm(self.target[idx, :2] - self._goal_centre()[idx, :2], axis=1) < 0.02
             manipulated = touching
         d_gt = np.linalg.norm(p - self.grasp_position()[idx], axis=1)
         self.stage[idx] = next_stage(self.stage[idx], d_gt < 0.003, manipulated, d_gt, self.grasp_task)

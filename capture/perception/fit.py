@@ -719,7 +719,7 @@ def _fit_cut_rectangle(view: PlateView, half: np.ndarray, centre: np.ndarray, ya
     first = np.array([centre[0], centre[1], yaw])
     if np.median(_rectangle_distance(edge, half, first)) <= _CUT_MISFIT:
         return centre, yaw  # cut along a side: the first estimate (side faces corrected) holds
-    fit = least_squares(lambda p: _rectangle_distance(edge, half, p), np.array([centre[0], centre[1], yaw]),
+    fit = least_squares(lambda p: _rectangle_distance(edge, half, p), first,
                         loss="soft_l1", f_scale=0.003, x_scale=np.array([0.01, 0.01, 0.1]), max_nfev=30)
     return fit.x[:2].copy(), float(fit.x[2])
 
