@@ -98,6 +98,8 @@ def main() -> int:
     parser.add_argument("--task", default="pick_place")
     parser.add_argument("--seconds", type=float, default=120.0, help="wall clock the recorded session lasts at least")
     parser.add_argument("--clock", default="realtime", choices=("realtime", "lockstep"))
+    parser.add_argument("--cpu-latency", type=int, default=0, metavar="US",
+                        help="the CPU wake-up latency the frame -> command path asks for (-1: none; session --help)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     log, session = args.log, {}
@@ -109,7 +111,8 @@ def main() -> int:
         log = str(Path(tempfile.mkdtemp()) / "session.mcap")
         episodes = max(1, int(args.seconds // 60) + 1)  # a pick_place episode lasts 15-75 s of cell time
         t0 = time.time()
-        summary = run_session(SessionConfig(task=args.task, episodes=episodes, record=log, clock=args.clock),
+        summary = run_session(SessionConfig(task=args.task, episodes=episodes, record=log, clock=args.clock,
+                                             cpu_latency_us=args.cpu_latency),
                               progress=(lambda _: None) if args.json else print)
         rec = summary["recorder"] or {}
         session = {"wall_s": round(time.time() - t0, 1), "episodes": summary["episodes"],

@@ -59,6 +59,7 @@ class SessionConfig:
     policy: str | None = None
     clock: str = "lockstep"
     realtime_priority: int = 10          # realtime: SCHED_FIFO priority of perception, twin, planner (0: none)
+    cpu_latency_us: int = 0              # realtime: the CPU wake-up latency they ask the kernel for (-1: none)
     split_size_mb: float | None = None
     split_duration_s: float | None = None
     max_steps: int = 1500
@@ -180,7 +181,7 @@ def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
                                episodes=config.episodes, seeds=tuple(config.seeds()),
                                source="truth" if config.ground_truth else "perception", planner=planner,
                                clock=config.clock, realtime_priority=config.realtime_priority,
-                               max_steps=config.max_steps, camera_hz=config.camera_hz,
+                               cpu_latency_us=config.cpu_latency_us, max_steps=config.max_steps, camera_hz=config.camera_hz,
                                width=config.width, height=config.height, foreign=config.foreign,
                                foreign_steps=tuple(config.foreign_steps))
     from capture.nodes.configs import plant_config

@@ -57,6 +57,9 @@ def add_session_parsers(sub) -> None:
     p.add_argument("--realtime-priority", type=int, default=10, metavar="N",
                    help="with --clock realtime: perception, twin and planner run under SCHED_FIFO at this priority "
                         "(1-99, default 10; 0: the normal scheduler)")
+    p.add_argument("--cpu-latency", type=int, default=0, metavar="US", dest="cpu_latency_us",
+                   help="with --clock realtime: the CPU wake-up latency in µs those nodes ask the kernel for "
+                        "(/dev/cpu_dma_latency; default 0: idle CPUs poll, not sleep; -1: do not ask)")
     p.add_argument("--cell", default="cell0", help="cell name: the key space twincell/<cell>/")
     p.add_argument("--connect", action="append", default=[], help="also connect to this Zenoh endpoint (a router)")
     p.add_argument("--port", type=int, default=0,
@@ -97,7 +100,7 @@ def session_config(args: argparse.Namespace):
                          seed=args.seed, record=args.record, ground_truth=args.ground_truth, cell=args.cell,
                          connect=tuple(args.connect), port=args.port, planner_mode=args.planner, d_t=args.d_t, d_s=args.d_s,
                          policy=args.policy, clock=args.clock, realtime_priority=args.realtime_priority,
-                         split_size_mb=args.split_size,
+                         cpu_latency_us=args.cpu_latency_us, split_size_mb=args.split_size,
                          split_duration_s=args.split_duration, record_images=not args.skip_images,
                          width=args.width, height=args.height, camera_hz=args.camera_hz, max_steps=args.max_steps,
                          foreign=args.foreign, foreign_steps=foreign_steps)

@@ -8,6 +8,8 @@ distance that matches what PhysX sees.
 
 from __future__ import annotations
 
+import functools
+
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -145,8 +147,10 @@ def write_urdf(path: str | Path) -> Path:
     return path
 
 
+@functools.lru_cache(maxsize=None)
 def part_boxes(link: str) -> tuple[np.ndarray, np.ndarray]:
-    """Collision boxes of a link in its own frame: (k, 4, 4) poses and (k, 3) half extents."""
+    """Collision boxes of a link in its own frame: (k, 4, 4) poses and (k, 3) half extents (constants,
+    read-only: perception asks for them on every frame)."""
     parts = LINK_PARTS[link]
     poses = np.tile(np.eye(4), (len(parts), 1, 1))
     half = np.empty((len(parts), 3))
@@ -154,4 +158,6 @@ def part_boxes(link: str) -> tuple[np.ndarray, np.ndarray]:
         poses[i, :3, :3] = rpy_to_matrix(p.rpy)
         poses[i, :3, 3] = p.xyz
         half[i] = np.asarray(p.box_size) / 2
+    poses.setflags(write=False)
+    half.setflags(write=False)
     return poses, half

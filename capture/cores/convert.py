@@ -81,9 +81,10 @@ def image_array(msg: RawImage) -> np.ndarray:
         raise ConfigError(f"image encoding {msg.encoding!r} is not one of {sorted(dtypes)}")
     dtype, channels = dtypes[msg.encoding]
     expected = msg.width * msg.height * channels * np.dtype(dtype).itemsize
-    if len(msg.data) != expected:
-        raise ConfigError(f"a {msg.width}x{msg.height} {msg.encoding} image needs {expected} bytes, got {len(msg.data)}")
-    a = np.frombuffer(msg.data, dtype=dtype)
+    data = msg.data  # each read of a bytes field is a copy of it
+    if len(data) != expected:
+        raise ConfigError(f"a {msg.width}x{msg.height} {msg.encoding} image needs {expected} bytes, got {len(data)}")
+    a = np.frombuffer(data, dtype=dtype)
     return a.reshape(msg.height, msg.width, channels) if channels > 1 else a.reshape(msg.height, msg.width)
 
 
@@ -105,14 +106,13 @@ def set_pose(msg, m: np.ndarray) -> None:
 
 def tf_poses(msg: FrameTransforms) -> dict[str, np.ndarray]:
     """child frame → 4x4 world pose of a FrameTransforms message (all from the world)."""
-    out = {}
-    for tf in msg.transforms:
-        m = np.eye(4)
-        r = tf.rotation
-        m[:3, :3] = quat_to_matrix([r.w, r.x, r.y, r.z])
-        m[:3, 3] = (tf.translation.x, tf.translation.y, tf.translation.z)
-        out[tf.child_frame_id] = m
-    return out
+    if not msg.transforms:
+        return {}
+    m = np.tile(np.eye(4), (len(msg.transforms), 1, 1))
+    m[:, :3, :3] = quat_to_matrix([(tf.rotation.w, tf.rotation.x, tf.rotation.y, tf.rotation.z)
+                                   for tf in msg.transforms])  # one batched call: every frame has a tf
+    m[:, :3, 3] = [(tf.translation.x, tf.translation.y, tf.translation.z) for tf in msg.transforms]
+    return {tf.child_frame_id: m[i] for i, tf in enumerate(msg.transforms)}
 
 
 def transforms(poses: dict[str, np.ndarray], t: float, parent: str = "world") -> FrameTransforms:

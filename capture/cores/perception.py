@@ -20,6 +20,7 @@ from capture.messages import (CameraCalibration, FrameTransforms, PosesInFrame, 
                               topic_key)
 from capture.perception.camera import CameraFrame
 from capture.perception.core import PerceptionConfig, PerceptionResult, perceive_stages
+from capture.perception.models import OBSTACLE_LABELS
 from twincell.errors import ConfigError
 
 __all__ = ["PerceptionNodeConfig", "PerceptionCore", "link_boxes"]
@@ -34,6 +35,8 @@ class PerceptionNodeConfig:
     known_radius: float = 0.035  # m (in x, y) from where a known part was last seen: a blob there is that part
     track: bool = True  # start each object's fit from its fit in the previous frame (perceive's prior)
     track_refresh: int = 12  # every this many frames of an episode, the global search instead (once a second)
+    track_obstacle: bool = True  # the obstacle's stage looks on a window around its last fit, on every frame
+    #                              (the whole frame's fit finds it afresh each time: only where to look is carried)
 
     def perception_config(self, width: int, height: int) -> PerceptionConfig:
         return PerceptionConfig(width=width, height=height)
@@ -89,13 +92,17 @@ class PerceptionCore:
         inputs = [(self.key("camera/color"), c_seq), (self.key("camera/depth"), d_seq),
                   (self.key("camera/calibration"), k_seq), (self.key("tf"), f_seq)]
         prior = self._prior if self.config.track and self._frames % self.config.track_refresh else {}
-        stages = self._perceive(c, d, k, f, prior)
-        obstacle = next(stages)  # the obstacle's fit does not track: it rests on the frame alone
+        targets = {label: p for label, p in prior.items() if label not in OBSTACLE_LABELS}
+        obstacle_prior = {label: p for label, p in self._prior.items() if label in OBSTACLE_LABELS}
+        stages = self._perceive(c, d, k, f, {**targets, **obstacle_prior} if self.config.track_obstacle else targets)
+        obstacle = next(stages)
+        rests = [(self.key("perception/detections"), self._prior_seq)]  # the last detections, where it tracked
         n = self.seq.next("perception/obstacle")
-        yield [Output("perception/obstacle", detections_message(obstacle, header(n, t, episode, inputs), c_seq), n)]
+        hdr = header(n, t, episode, inputs + (rests if self.config.track_obstacle and obstacle_prior else []))
+        yield [Output("perception/obstacle", detections_message(obstacle, hdr, c_seq), n)]
         result = next(stages)
         if prior:  # this frame's detections rest on the last ones too
-            inputs.append((self.key("perception/detections"), self._prior_seq))
+            inputs.extend(rests)
         n = self.seq.next("perception/detections")
         self._frames += 1
         self._prior = result.fits()

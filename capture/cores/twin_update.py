@@ -12,6 +12,7 @@ view of the part behind the fingers, not a move, and is not taken.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -104,6 +105,12 @@ class TwinCore:
         """The twin state for one robot state, with the newest detections (or none yet) and, where the
         obstacle comes ahead of them (``perception/obstacle``, a newer frame's), its sighting: then the
         obstacle is taken from that and the targets and the halt from ``detections``."""
+        return [o for part in self.update_stages(robot, detections, obstacle) for o in part]
+
+    def update_stages(self, robot: tuple[RobotState, int], detections: tuple[Detections, int] | None,
+                      obstacle: tuple[Detections, int] | None = None) -> Iterator[list[Output]]:
+        """``update`` in two parts: the twin state, which the planner waits for, then the scene for
+        viewers. Run it to the end: the scene's sequence numbers count on it."""
         (r, r_seq) = robot
         t = r.header.stamp
         inputs = [(self.key("robot/state"), r_seq)]
@@ -152,7 +159,8 @@ class TwinCore:
             target_seen=self._target is not None, obstacle_seen=obstacle_seen,
             perception_age=t - self._seen_at if self._seen_at is not None else float("inf"), task_done=s.success,
             halt=halt, halt_reason=halt_reason)
-        return [Output("twin/state", msg, n), Output("twin/scene", self._scene(s, t), self.seq.next("twin/scene"))]
+        yield [Output("twin/state", msg, n)]
+        yield [Output("twin/scene", self._scene(s, t), self.seq.next("twin/scene"))]
 
     def _sight_obstacle(self, det, at: float) -> bool:
         """Take one detection as a sighting of the cell's obstacle, if it is one and not older than the

@@ -45,6 +45,7 @@ class SessionSettings:
     perception_timeout: float = 30.0   # s the twin waits for a frame's detections in lockstep
     perception_lag: int = 1            # lockstep: the twin rests on the frame this many frames before the newest
     realtime_priority: int = 10        # realtime: SCHED_FIFO priority of the frame -> command path (0: none)
+    cpu_latency_us: int = 0            # realtime: the CPU wake-up latency that path asks for (PM QoS; -1: none)
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
@@ -54,6 +55,9 @@ class SessionSettings:
         if not 0 <= self.realtime_priority <= 99:
             raise ConfigError(f"realtime_priority (--realtime-priority) must be 0 (off) to 99 (SCHED_FIFO's range), "
                               f"got {self.realtime_priority}")
+        if self.cpu_latency_us < -1:
+            raise ConfigError(f"cpu_latency_us (--cpu-latency) must be a wake-up latency in µs, or -1 not to ask "
+                              f"for one, got {self.cpu_latency_us}")
         if len(self.seeds) != self.episodes:
             raise ConfigError(f"{self.episodes} episodes need {self.episodes} seeds, got {len(self.seeds)}")
 
@@ -166,19 +170,36 @@ class NodeContext:
 LATENCY_PATH = ("perception", "twin", "planner")  # the nodes between a camera frame and the command it leads to
 
 
+_PM_QOS = "/dev/cpu_dma_latency"
+_held: list[int] = []  # the PM QoS request's file: it stands while the file is open, so for the node's life
+
+
 def take_priority(name: str, settings: SessionSettings) -> None:
     """In a realtime session, the nodes of the frame -> command path run under SCHED_FIFO, as a robot
     cell's control software does: on a small machine the plant's CPU rendering and the recorder's
     compression would otherwise hold them up for tens of ms. They block on their queues between
     messages, and Linux keeps 5% of each second for other processes whatever they do. Set before the
     bus starts its threads, which inherit it; without the right to (CAP_SYS_NICE) the node says so and
-    runs at normal priority."""
-    if settings.clock != "realtime" or not settings.realtime_priority or name not in LATENCY_PATH:
+    runs at normal priority.
+
+    They also ask for a CPU wake-up latency (``cpu_latency_us``, PM QoS, as cyclictest and real-time
+    controllers do): with 0 an idle CPU polls instead of halting. Each stage wakes from idle once per
+    frame, and on a virtual machine a halted CPU took ~0.5 ms more per wake-up, and ran the stage's
+    first microseconds on cold caches (docs/session.md)."""
+    if settings.clock != "realtime" or name not in LATENCY_PATH:
         return
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(settings.realtime_priority))
-    except (AttributeError, OSError) as exc:
-        log(name, f"runs at normal priority: SCHED_FIFO {settings.realtime_priority} was refused ({exc})")
+    if settings.realtime_priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(settings.realtime_priority))
+        except (AttributeError, OSError) as exc:
+            log(name, f"runs at normal priority: SCHED_FIFO {settings.realtime_priority} was refused ({exc})")
+    if settings.cpu_latency_us >= 0 and not _held:
+        try:
+            fd = os.open(_PM_QOS, os.O_WRONLY)
+            os.write(fd, settings.cpu_latency_us.to_bytes(4, sys.byteorder, signed=True))
+            _held.append(fd)
+        except OSError as exc:
+            log(name, f"no CPU wake-up latency request: {_PM_QOS} refused it ({exc})")
 
 
 def run_node(name: str, settings: SessionSettings, body) -> int:

@@ -80,7 +80,8 @@ def main(ctx: NodeContext) -> None:
                 if late == 1 or late % 100 == 0:
                     log(ctx.name, f"{late} robot state(s) went on without the detections they rest on")
             pending.pop(0)
-            ctx.publish(core.update((robot, r_seq), det if det is not None else latest, obstacle))
+            for part in core.update_stages((robot, r_seq), det if det is not None else latest, obstacle):
+                ctx.publish(part)  # the state first: the planner waits for it, not for the scene
             latest = det if det is not None else latest
             if robot.final:
                 episodes.finished.add(episode)

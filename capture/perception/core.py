@@ -19,6 +19,8 @@ into one mask, and the hidden part of the model counts neither for nor against i
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 
@@ -214,6 +216,26 @@ def _world_rays(k: np.ndarray, pose: np.ndarray, hgt: int, wid: int) -> tuple[np
 _BOX_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
 
 
+def _box_windows(box_poses: np.ndarray, halves: np.ndarray, pose: np.ndarray, k: np.ndarray, hgt: int,
+                 wid: int) -> list[tuple[int, int, int, int] | None]:
+    """The image rectangle (u0, v0, u1, v1) that each (pose 4x4, half extents) box projects to, a pixel
+    more each way: the whole image when it reaches behind the camera, None when it is out of view.
+    All boxes in one batch: the robot's 16 go through this on every frame."""
+    box_poses, halves = np.asarray(box_poses, float).reshape(-1, 4, 4), np.asarray(halves, float).reshape(-1, 3)
+    corners = box_poses[:, None, :3, 3] + np.einsum("nsj,nij->nsi", _BOX_SIGNS[None] * halves[:, None], box_poses[:, :3, :3])
+    pc = (corners - pose[:3, 3]) @ pose[:3, :3]
+    behind = (pc[..., 2] <= 1e-3).any(axis=1)
+    z = np.where(pc[..., 2] > 1e-3, pc[..., 2], 1.0)
+    u = k[0, 0] * pc[..., 0] / z + k[0, 2]
+    v = k[1, 1] * pc[..., 1] / z + k[1, 2]
+    x0 = np.maximum(np.floor(u.min(axis=1)).astype(int) - 1, 0)
+    x1 = np.minimum(np.ceil(u.max(axis=1)).astype(int) + 2, wid)
+    y0 = np.maximum(np.floor(v.min(axis=1)).astype(int) - 1, 0)
+    y1 = np.minimum(np.ceil(v.max(axis=1)).astype(int) + 2, hgt)
+    return [(0, 0, wid, hgt) if b else (int(a), int(c), int(e), int(f)) if a < e and c < f else None
+            for b, a, c, e, f in zip(behind, x0, y0, x1, y1)]
+
+
 def _exclude(keep: np.ndarray, depth: np.ndarray, pose: np.ndarray, k: np.ndarray, boxes) -> np.ndarray:
     """Pixels of ``keep`` whose world point lies inside one of the (pose 4x4, half extents) boxes. Each box
     is tested on the image rectangle its corners project to: a pixel's point in the box's frame is an affine
@@ -221,19 +243,12 @@ def _exclude(keep: np.ndarray, depth: np.ndarray, pose: np.ndarray, k: np.ndarra
     hgt, wid = keep.shape
     eye, r_wc = pose[:3, 3], pose[:3, :3]
     inside = np.zeros((hgt, wid), bool)
-    for box_pose, half in boxes:
-        box_pose, half = np.asarray(box_pose, float), np.asarray(half, float)
-        corners = box_pose[:3, 3] + (_BOX_SIGNS * half) @ box_pose[:3, :3].T
-        pc = (corners - eye) @ r_wc
-        if (pc[:, 2] <= 1e-3).any():  # reaches behind the camera: test the whole image
-            x0, y0, x1, y1 = 0, 0, wid, hgt
-        else:
-            u = k[0, 0] * pc[:, 0] / pc[:, 2] + k[0, 2]
-            v = k[1, 1] * pc[:, 1] / pc[:, 2] + k[1, 2]
-            x0, x1 = max(int(np.floor(u.min())) - 1, 0), min(int(np.ceil(u.max())) + 2, wid)
-            y0, y1 = max(int(np.floor(v.min())) - 1, 0), min(int(np.ceil(v.max())) + 2, hgt)
-            if x0 >= x1 or y0 >= y1:
-                continue
+    boxes = [(np.asarray(box_pose, float), np.asarray(half, float)) for box_pose, half in boxes]
+    rects = _box_windows(np.array([b for b, _ in boxes]), np.array([h for _, h in boxes]), pose, k, hgt, wid)
+    for (box_pose, half), rect in zip(boxes, rects):
+        if rect is None:
+            continue
+        x0, y0, x1, y1 = rect
         sub = keep[y0:y1, x0:x1]
         if not sub.any():
             continue
@@ -281,25 +296,40 @@ class _Scene:
     views: Views
 
 
-def _masks(frame: CameraFrame, config: PerceptionConfig, exclude_boxes) -> _Scene | str:
+def _masks(frame: CameraFrame, config: PerceptionConfig, exclude_boxes,
+           window: tuple[int, int, int, int] | None = None) -> _Scene | str:
     """Stage 1: what stands on the table in the workspace (minus the excluded boxes), its colour classes and
-    its depth edges, on the smallest image crop that holds it. A string says why there is nothing."""
-    depth = np.array(frame.depth, dtype=np.float32)  # a copy: the frame is not modified
-    valid = (depth > 0) & (depth < np.inf)  # NaN, inf and negative depths are no return
+    its depth edges, on the smallest image crop that holds it. ``window`` (u0, v0, u1, v1): only those
+    pixels are looked at (the others are no return: what is fitted there reads none of them). A string
+    says why there is nothing."""
+    hgt, wid = np.shape(frame.depth)
+    u0, v0, u1, v1 = window if window is not None else (0, 0, wid, hgt)
+    win = (slice(v0, v1), slice(u0, u1))
+    d = np.array(frame.depth[win], dtype=np.float32)  # a copy: the frame is not modified
+    ok = (d > 0) & (d < np.inf)  # NaN, inf and negative depths are no return
+    d[~ok] = 0.0
+    if window is None:
+        depth, valid = d, ok
+    else:  # the pixels outside the window are no return
+        depth, valid = np.zeros((hgt, wid), np.float32), np.zeros((hgt, wid), bool)
+        depth[win], valid[win] = d, ok
     if not valid.any():
         return "depth frame has no valid return"
-    depth[~valid] = 0.0
     k, pose = np.asarray(frame.intrinsics, float), np.asarray(frame.camera_pose, float)
-    hgt, wid = depth.shape
     rays, planes = _world_rays(k, pose, hgt, wid)
-    x0, x1, y0, y1, z1 = config.workspace
+    d, x0, x1, y0, y1, z1 = depth[win], *config.workspace
     eye = pose[:3, 3].astype(np.float32)
-    wz = depth * planes[2] + eye[2]
-    keep = valid & (wz > config.table_clearance) & (wz < z1)
-    wx = depth * planes[0] + eye[0]
-    keep &= (wx > x0) & (wx < x1)
-    wy = depth * planes[1] + eye[1]
-    keep &= (wy > y0) & (wy < y1)
+    wz = d * planes[2][win] + eye[2]
+    inside = valid[win] & (wz > config.table_clearance) & (wz < z1)
+    wx = d * planes[0][win] + eye[0]
+    inside &= (wx > x0) & (wx < x1)
+    wy = d * planes[1][win] + eye[1]
+    inside &= (wy > y0) & (wy < y1)
+    if window is None:
+        keep = inside
+    else:
+        keep = np.zeros((hgt, wid), bool)
+        keep[win] = inside
     hidden = _exclude(keep, depth, pose, k, exclude_boxes) if exclude_boxes else None
     if hidden is not None:
         keep &= ~hidden
@@ -335,18 +365,21 @@ def perceive(frame: CameraFrame, config: PerceptionConfig = PerceptionConfig(),
     search, which it falls back to when the tracked fit does not score ``min_score``); the result is a
     function of (frame, config, boxes, prior). Never raises on bad input: an unusable frame gives no
     detection and ``reason`` says why."""
-    *_, result = perceive_stages(frame, config, exclude_boxes, prior)
+    targets = {k: v for k, v in (prior or {}).items() if k not in MODELS or MODELS[k].kind != "obstacle"}
+    *_, result = perceive_stages(frame, config, exclude_boxes, targets)  # a tracked obstacle would go unused
     return result
 
 
 def perceive_stages(frame: CameraFrame, config: PerceptionConfig = PerceptionConfig(),
                     exclude_boxes=None, prior: Mapping[str, np.ndarray] | None = None) -> Iterator[PerceptionResult]:
     """``perceive`` in two results, as soon as each is known: first the obstacle alone (its detection, no
-    unknown objects: a few ms, what a planner needs first to stay clear of it), then the whole frame,
-    which is ``perceive``'s result (the obstacle in it is the same). The obstacle is fitted before
-    anything else anyway: where it passes in front of an object, the object's pieces either side of it
-    are joined through its pixels. Always yields exactly two results; an unusable frame gives the same
-    result with its ``reason`` twice."""
+    unknown objects: what a planner needs first to stay clear of it), then the whole frame, which is
+    ``perceive``'s result. With the obstacle in ``prior`` (its last fit), the first is tracked: fitted on
+    the image window around that fit alone (``TRACK_MARGIN``), 3-5 ms; without, or where the window does
+    not show it, it is the whole frame's own obstacle, fitted first anyway (about 10 ms): where it passes
+    in front of an object, the object's pieces either side of it are joined through its pixels. The
+    whole frame's obstacle never rests on the prior. Always yields exactly two results; an unusable
+    frame gives the same result with its ``reason`` twice."""
     why = _check(frame, config)
     if why is not None:
         yield from (PerceptionResult([], [], why),) * 2
@@ -376,21 +409,64 @@ def _cloud(points: np.ndarray, config: PerceptionConfig) -> tuple[np.ndarray, ob
 
 def _perceive(frame: CameraFrame, config: PerceptionConfig, exclude_boxes,
               prior: Mapping[str, np.ndarray]) -> Iterator[PerceptionResult]:
-    """Stages 1-4; yields the obstacle's result once the white masks are fitted, then the frame's."""
+    """Stages 1-4; yields the obstacle's result (tracked near its prior, or once the frame's white masks
+    are fitted), then the frame's."""
+    tracked = _track_obstacle(frame, config, exclude_boxes, prior)
+    if tracked is not None:
+        yield tracked
     scene = _masks(frame, config, exclude_boxes)
     if isinstance(scene, str):
-        yield from (PerceptionResult([], [], scene),) * 2
+        yield from (PerceptionResult([], [], scene),) * (1 if tracked is not None else 2)
         return
     work = _Fitting(scene, config, prior)
     # The obstacle (white) first: where it passes in front of an object, the object's visible pieces on
     # either side of it are joined through its pixels into one mask.
     work.fit_class("white")
-    obstacles = [f for f in _one_per_label(work.found)[0] if MODELS[f[0]].kind == "obstacle"]
-    yield PerceptionResult(_detections(obstacles), [], None if obstacles else "no obstacle found")
+    if tracked is None:
+        obstacles = [f for f in _one_per_label(work.found)[0] if MODELS[f[0]].kind == "obstacle"]
+        yield PerceptionResult(_detections(obstacles), [], None if obstacles else "no obstacle found")
     for cname in COLOR_CLASSES:
         if cname != "white":
             work.fit_class(cname)
     yield work.result()
+
+
+TRACK_MARGIN = 0.04  # m the obstacle's box grows by for the window searched in the next frame (it moves <= 1 cm)
+TRACK_JUMP = 0.02  # m: a tracked fit farther than this from the prior is not trusted; the whole frame decides
+
+
+def _track_obstacle(frame: CameraFrame, config: PerceptionConfig, exclude_boxes,
+                    prior: Mapping[str, np.ndarray]) -> PerceptionResult | None:
+    """The obstacle near its prior fit: the masks and the plate fit on the image window that its box, grown
+    by ``TRACK_MARGIN``, projects to (a tenth of the frame or so), with its own model only: 3-5 ms, where
+    the whole frame's white masks take about 10 (the latency path waits for it). None without an obstacle
+    in ``prior``, or when the window does not show it where it was: then the whole frame decides."""
+    tracked = [(label, np.asarray(theta, float)) for label, theta in prior.items()
+               if label in config.objects and MODELS[label].kind == "obstacle"]
+    if len(tracked) != 1:
+        return None
+    label, theta = tracked[0]
+    model = MODELS[label]
+    k, pose = np.asarray(frame.intrinsics, float), np.asarray(frame.camera_pose, float)
+    hgt, wid = np.shape(frame.depth)
+    window, = _box_windows(model.pose_matrix(theta), np.asarray(model.parts[0].size, float) + TRACK_MARGIN, pose, k,
+                           hgt, wid)
+    if window is None:
+        return None
+    scene = _masks(frame, config, exclude_boxes, window)
+    if isinstance(scene, str):
+        return None
+    work = _Fitting(scene, _looking_for(config, label), {})
+    work.fit_class("white")
+    found = _one_per_label(work.found)[0]
+    if not found or np.linalg.norm(found[0][1][:2] - theta[:2]) > TRACK_JUMP:
+        return None
+    return PerceptionResult(_detections(found), [], None)
+
+
+@functools.lru_cache(maxsize=16)
+def _looking_for(config: PerceptionConfig, *labels: str) -> PerceptionConfig:
+    return dataclasses.replace(config, objects=labels)
 
 
 def _detections(found: list[tuple]) -> list[Detection]:

@@ -167,7 +167,12 @@ def test_perception_core_on_plant_frames(render_available):
                                                                  for i in det.header.inputs]
     for d in det.detections:
         assert np.linalg.norm(from_matrix(d.pose)[:3, 3] - found[d.label][:3, 3]) < 0.001
-    for _ in range(core.config.track_refresh - 2):
+    # The obstacle too, on a window around its last fit: that message names the detections it looked from.
+    ahead = _by(core.process(0, *frame))["perception/obstacle"].message
+    assert ("perception/detections", det.header.sequence) in [(i.topic.split("/", 2)[2], i.sequence)
+                                                              for i in ahead.header.inputs]
+    assert np.linalg.norm(from_matrix(ahead.detections[0].pose)[:3, 3] - found["plate"][:3, 3]) < 0.001
+    for _ in range(core.config.track_refresh - 3):
         core.process(0, *frame)
     det = _by(core.process(0, *frame))["perception/detections"].message
     assert len(det.header.inputs) == 4

@@ -357,6 +357,42 @@ def test_target_half_hidden_by_the_obstacle_is_still_found_and_the_obstacle_come
 
 
 @pytest.mark.render
+def test_the_obstacle_is_tracked_on_a_window_around_its_last_fit_and_found_afresh_where_it_is_not(monkeypatch):
+    import sapien
+
+    import capture.perception.core as core
+    from capture.perception.camera import SapienCameraSource
+    from capture.perception.evaluate import robot_boxes
+    from twin.cell import Cell, CellConfig
+
+    cell = Cell(CellConfig(task="pick_place", obstacle="plate", render=True))
+    cell.reset(4)
+    source = SapienCameraSource(cell, DepthNoise(), seed=3)
+    last = perceive(source.read(), PerceptionConfig(), exclude_boxes=robot_boxes(cell)).by_label("plate")
+    p = np.asarray(cell.obstacle.pose.p, float)
+    cell.obstacle.set_pose(sapien.Pose(p + [0.006, -0.004, 0.0]))  # where it is a frame later, or about
+    frame, boxes = source.read(), robot_boxes(cell)
+    windows = []
+    masks = core._masks
+    monkeypatch.setattr(core, "_masks", lambda *a: windows.append(a[3] if len(a) > 3 else None) or masks(*a))
+    tracked, whole = perceive_stages(frame, PerceptionConfig(), boxes, {"plate": last.params})
+    (u0, v0, u1, v1), full = windows
+    assert full is None and (u1 - u0) * (v1 - v0) < 0.25 * 640 * 480  # a window first, then the whole frame
+    assert [d.label for d in tracked.detections] == ["plate"] and not tracked.unknown
+    assert np.linalg.norm(tracked.detections[0].pose[:3, 3] - (p + [0.006, -0.004, 0.0])) < 0.004
+    assert np.allclose(tracked.detections[0].pose, whole.by_label("plate").pose, atol=1e-3)
+    # The whole frame's result does not rest on the obstacle's prior: it is perceive's, byte for byte.
+    alone = perceive(frame, PerceptionConfig(), boxes)
+    assert [(d.label, d.pose.tobytes()) for d in whole.detections] == [(d.label, d.pose.tobytes()) for d in alone.detections]
+    # A prior where the plate is not (15 cm off): the window shows no plate there, the whole frame finds it.
+    windows.clear()
+    off = last.params + np.array([0.0, 0.15, 0.0, 0.0, 0.0])
+    first, _ = perceive_stages(frame, PerceptionConfig(), boxes, {"plate": off})
+    assert len(windows) == 2 and windows[0] is not None and windows[1] is None
+    assert first.detections[0].pose.tobytes() == alone.by_label("plate").pose.tobytes()
+
+
+@pytest.mark.render
 def test_a_plate_cut_by_the_image_border_at_a_slant_is_still_the_plate():
     """Near the cell's far corner the plate leaves the image; its outline's bounding rectangle is then
     not the plate's, and the plate was an unknown object (a halt) and no obstacle (a blind twin)."""

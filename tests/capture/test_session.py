@@ -205,6 +205,7 @@ def test_realtime_session_acts_on_the_obstacle_ahead_and_replays_exactly(tmp_pat
                 policies[name] = os.sched_getscheduler(pid)
             except OSError:
                 pass
+        policies["cpu_latency"] = _cpu_latency()
 
     config = SessionConfig(task="button_press", episodes=1, record=str(log), clock="realtime", max_steps=40,
                            port=free_port(), cell="rt")
@@ -221,7 +222,18 @@ def test_realtime_session_acts_on_the_obstacle_ahead_and_replays_exactly(tmp_pat
     if os.geteuid() == 0:
         assert {policies.get(n) for n in ("perception", "twin", "planner")} == {os.SCHED_FIFO}, policies
         assert policies.get("plant") == os.SCHED_OTHER
+    if _cpu_latency() is not None:  # the path's request of a 0 µs CPU wake-up stood while it ran, and went with it
+        assert policies["cpu_latency"] == 0 and _cpu_latency() > 0
     assert main(["verify", str(log)]) == 0
+
+
+def _cpu_latency() -> int | None:
+    """The CPU wake-up latency (µs) the kernel's PM QoS holds now, or None where it cannot be read."""
+    try:
+        with open("/dev/cpu_dma_latency", "rb") as f:
+            return int.from_bytes(f.read(4), sys.byteorder, signed=True)
+    except OSError:
+        return None
 
 
 def test_session_settings_refuse_a_priority_outside_sched_fifo(tmp_path):
@@ -230,6 +242,8 @@ def test_session_settings_refuse_a_priority_outside_sched_fifo(tmp_path):
 
     with pytest.raises(ConfigError, match="realtime_priority"):
         SessionSettings(realtime_priority=100)
+    with pytest.raises(ConfigError, match="cpu_latency_us"):
+        SessionSettings(cpu_latency_us=-2)
     from twincell.cli import main
 
     assert main(["session", "--task", "pick_place", "--clock", "realtime", "--realtime-priority", "100",
