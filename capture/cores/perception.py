@@ -162,7 +162,9 @@ class PerceptionCore:
         """Unknown blobs that are known parts seen badly are not foreign objects: a blob at the gripper
         (a part it holds, cut up by the fingers' boxes, scores low against every model; anything else
         that close touches the fingers already), or where a part of the cell was last seen (a target
-        half hidden by the arm above it, merged with what is left of the fingers)."""
+        half hidden by the arm above it, merged with what is left of the fingers): its median within
+        ``known_radius`` of that place, or within that and half the blob's extent when the part is also
+        the model the blob looks most like (a drawer handle of which only one end shows)."""
         from planning.zu3 import TCP_OFFSET
 
         if not result.unknown:
@@ -176,8 +178,11 @@ class PerceptionCore:
             c = np.asarray(u.centroid, float)
             if tcp is not None and np.linalg.norm(c - tcp) <= self.config.hand_radius:
                 return True
-            return any(np.linalg.norm(c[:2] - pose[:2, 3]) <= self.config.known_radius and abs(c[2] - pose[2, 3]) < 0.05
-                       for pose in self._last_known.values())
+            # A blob that looks most like the part it lies over may reach farther: its median is off the
+            # part's place by as much as the pieces of it that show are to one side.
+            spread = 0.5 * float(np.max(np.asarray(u.extent, float)[:2]))
+            return any(np.linalg.norm(c[:2] - pose[:2, 3]) <= self.config.known_radius + (spread if u.best_label == label else 0.0)
+                       and abs(c[2] - pose[2, 3]) < 0.05 for label, pose in self._last_known.items())
 
         return PerceptionResult(result.detections, [u for u in result.unknown if not explained(u)], result.reason)
 

@@ -240,6 +240,15 @@ def test_unknown_blobs_at_the_gripper_or_a_known_part_do_not_halt():
                               [blob(0.41, 0.11, 0.02), blob(0.30, -0.10, 0.33), blob(0.45, -0.15, 0.02)])
     kept = core._explain_unknown(result, {"gripper_base": gripper}).unknown
     assert [tuple(np.round(u.centroid, 2)) for u in kept] == [(0.45, -0.15, 0.02)]
+    # One end of a drawer handle, 10 cm long, shows: its blob's median is 4.5 cm off the handle's place.
+    # It looks most like the handle, so it is the handle; the same blob that looks like something else halts.
+    handle = np.eye(4)
+    handle[:3, 3] = (0.384, -0.073, 0.05)
+    core._last_known["drawer_handle"] = handle
+    end = UnknownObject(np.array([0.405, -0.113, 0.054]), np.array([0.041, 0.099, 0.016]), 284, "drawer_handle", 0.38)
+    other = UnknownObject(end.centroid, end.extent, 284, "switch_lever", 0.38)
+    kept = core._explain_unknown(PerceptionResult([], [end, other]), {}).unknown
+    assert [u.best_label for u in kept] == ["switch_lever"]
 
 
 def test_twin_does_not_take_a_target_that_jumps_behind_the_fingers():
