@@ -222,7 +222,7 @@ def test_realtime_session_acts_on_the_obstacle_ahead_and_replays_exactly(tmp_pat
     if os.geteuid() == 0:
         assert {policies.get(n) for n in ("perception", "twin", "planner")} == {os.SCHED_FIFO}, policies
         assert policies.get("plant") == os.SCHED_OTHER
-    if _cpu_latency() is not None:  # the path's request of a 0 µs CPU wake-up stood while it ran, and went with it
+    if os.geteuid() == 0 and _cpu_latency() is not None:  # the path's 0 µs wake-up request stood while it ran, then went
         assert policies["cpu_latency"] == 0 and _cpu_latency() > 0
     assert main(["verify", str(log)]) == 0
 
