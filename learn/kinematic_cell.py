@@ -140,7 +140,7 @@ class KinematicCell:
             self.goal[i] = self.target[i] + [0, 0, FINGERTIP_BELOW_TCP - ButtonPress.TRAVEL - 0.002]
         else:  # cube_push
             self.target[i] = [xy[0], xy[1], CubePush.HALF]
-            self.goal[i] = self._behind(np.array([[xy[0] - CubePush.PUSH, xy[1], CubePush.HALF]]))[0]
+            self.goal[i] = CubePush.push_point(np.array([[xy[0] - CubePush.PUSH, xy[1], CubePush.HALF]]))[0]
 
     def _sample_motion(self, i: int, rng: np.random.Generator) -> None:
         """The twin's own draw (``twin.obstacle.sample_motion``), so a seed gives both cells one world."""
@@ -153,15 +153,9 @@ class KinematicCell:
         r = LightSwitch.LEVER_LEN - 0.008
         return pivot + np.stack([r * np.sin(tilt), np.zeros_like(tilt), r * np.cos(tilt)], axis=-1)
 
-    @staticmethod
-    def _behind(centre: np.ndarray, side: np.ndarray | float = 1.0) -> np.ndarray:
-        """The cube's push point at its far face (``side`` +1) or its near face (-1): ``CubePush._behind``."""
-        offset = np.array([CubePush.HALF + 0.01 + 0.002, 0.0, FINGERTIP_BELOW_TCP + 0.008 - CubePush.HALF])
-        return centre + np.asarray(side, float)[..., None] * offset * [1.0, 0.0, 0.0] + offset * [0.0, 1.0, 1.0]
-
     def _goal_centre(self) -> np.ndarray:
         """Where cube_push's cube must end: ``goal`` holds the far face's push point there."""
-        return self.goal - self._behind(np.zeros(3))
+        return self.goal - CubePush.push_point(np.zeros(3))
 
     def _cube_side(self) -> np.ndarray:
         """``CubePush.side`` of every cell: -1 where the cube is more than PAST beyond its goal."""
@@ -169,7 +163,7 @@ class KinematicCell:
 
     def goal_position(self) -> np.ndarray:
         if self.task == "cube_push":
-            back = self._behind(self._goal_centre(), -1.0)
+            back = CubePush.push_point(self._goal_centre(), -1.0)
             return np.where(self._cube_side()[:, None] > 0, self.goal, back)
         return self.goal
 
@@ -181,7 +175,7 @@ class KinematicCell:
         if self.task == "button_press":
             return self.target + np.array([0, 0, FINGERTIP_BELOW_TCP])
         if self.task == "cube_push":
-            return self._behind(self.target, self._cube_side())
+            return CubePush.push_point(self.target, self._cube_side())
         return self.target
 
     def grasp_yaw(self) -> np.ndarray:

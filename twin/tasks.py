@@ -465,17 +465,19 @@ class CubePush(TaskFixture):
         dragged there by the avoiding arm)."""
         return -1.0 if self.target_pose()[0, 3] < self.goal[0] - self.PAST else 1.0
 
-    def _behind(self, centre: np.ndarray, side: float) -> np.ndarray:
-        # Closed fingers are 2 cm thick along x; touch the cube's pushed face at mid-height.
-        offset = np.array([self.HALF + 0.01 + 0.002, 0.0, FINGERTIP_BELOW_TCP + 0.008 - self.HALF])
-        offset[0] *= side
-        return centre + offset
+    @staticmethod
+    def push_point(centre: np.ndarray, side: np.ndarray | float = 1.0) -> np.ndarray:
+        """The TCP's place to push a cube at ``centre`` from its far face (``side`` +1) or its near face
+        (-1); batched over (..., 3) centres and sides (the kinematic training cell's). Closed fingers are
+        2 cm thick along x; they touch the pushed face at mid-height."""
+        offset = np.array([CubePush.HALF + 0.01 + 0.002, 0.0, FINGERTIP_BELOW_TCP + 0.008 - CubePush.HALF])
+        return centre + np.asarray(side, float)[..., None] * offset * [1.0, 0.0, 0.0] + offset * [0.0, 1.0, 1.0]
 
     def grasp_pose(self) -> np.ndarray:
-        return down_pose(self._behind(self.target_pose()[:3, 3], self.side()), 0.0)
+        return down_pose(self.push_point(self.target_pose()[:3, 3], self.side()), 0.0)
 
     def goal_position(self) -> np.ndarray:
-        return self._behind(self.goal, self.side())
+        return self.push_point(self.goal, self.side())
 
     def progress(self) -> float:
         return float(np.linalg.norm(self.target_pose()[:2, 3] - self.goal[:2]))

@@ -313,14 +313,14 @@ def _masks(frame: CameraFrame, config: PerceptionConfig, exclude_boxes,
     else:  # the pixels outside the window are no return
         depth, valid = np.zeros((hgt, wid), np.float32), np.zeros((hgt, wid), bool)
         depth[win], valid[win] = d, ok
-    if not valid.any():
+    if not ok.any():
         return "depth frame has no valid return"
     k, pose = np.asarray(frame.intrinsics, float), np.asarray(frame.camera_pose, float)
     rays, planes = _world_rays(k, pose, hgt, wid)
-    d, x0, x1, y0, y1, z1 = depth[win], *config.workspace
+    x0, x1, y0, y1, z1 = config.workspace
     eye = pose[:3, 3].astype(np.float32)
     wz = d * planes[2][win] + eye[2]
-    inside = valid[win] & (wz > config.table_clearance) & (wz < z1)
+    inside = ok & (wz > config.table_clearance) & (wz < z1)
     wx = d * planes[0][win] + eye[0]
     inside &= (wx > x0) & (wx < x1)
     wy = d * planes[1][win] + eye[1]
