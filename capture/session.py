@@ -27,6 +27,7 @@ from pathlib import Path
 from capture.bus import Bus, BusConfig, free_port
 from capture.messages import EpisodeEvent, EpisodeOutcome, LOG_FORMAT_VERSION
 from capture.nodes.base import SessionSettings
+from planning.adaptive import TASK_ZONE
 from twincell.errors import ConfigError, TwincellError
 
 __all__ = ["SessionConfig", "run_session", "OUTCOME_NAMES", "session_metadata"]
@@ -56,6 +57,7 @@ class SessionConfig:
     planner_mode: str = "adaptive"
     d_t: float = 0.29
     d_s: float = 0.037
+    task_zone: float = TASK_ZONE         # D_F instead of D_T this near the manipulation (0: the paper's switch)
     policy: str | None = None
     clock: str = "lockstep"
     realtime_priority: int = 10          # realtime: SCHED_FIFO priority of perception, twin, planner (0: none)
@@ -176,7 +178,8 @@ def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
     port = config.port or free_port()
     hub = f"tcp/127.0.0.1:{port}"
     node_bus = BusConfig(cell=config.cell, connect=(hub, *config.connect)).to_dict()
-    planner = {"mode": config.planner_mode, "d_t": config.d_t, "d_s": config.d_s, "policy": config.policy}
+    planner = {"mode": config.planner_mode, "d_t": config.d_t, "d_s": config.d_s, "task_zone": config.task_zone,
+               "policy": config.policy}
     settings = SessionSettings(bus=node_bus, task=config.task, obstacle=config.obstacle, motion=config.motion,
                                episodes=config.episodes, seeds=tuple(config.seeds()),
                                source="truth" if config.ground_truth else "perception", planner=planner,

@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from planning.adaptive import TASK_ZONE
+
 __all__ = ["add_session_parsers", "session_config"]
 
 
@@ -51,6 +53,9 @@ def add_session_parsers(sub) -> None:
     p.add_argument("--planner", choices=("adaptive", "pure", "geometry"), default="adaptive")
     p.add_argument("--d-t", type=float, default=0.29, help="switch distance D_T, m")
     p.add_argument("--d-s", type=float, default=0.037, help="step size D_S")
+    p.add_argument("--task-zone", type=float, default=TASK_ZONE, metavar="M",
+                   help=f"within M of the stage's grasp or goal, D_F replaces D_T as the switch distance (default "
+                        f"{TASK_ZONE}; 0: the paper's switch on D_T alone)")
     p.add_argument("--policy", help="policy file (default: the shipped policy of the task)")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep: the plant waits for each command (default); realtime: 20 Hz, late commands hold")
@@ -99,6 +104,7 @@ def session_config(args: argparse.Namespace):
     return SessionConfig(task=args.task, obstacle=args.obstacle, motion=args.motion, episodes=args.episodes,
                          seed=args.seed, record=args.record, ground_truth=args.ground_truth, cell=args.cell,
                          connect=tuple(args.connect), port=args.port, planner_mode=args.planner, d_t=args.d_t, d_s=args.d_s,
+                         task_zone=args.task_zone,
                          policy=args.policy, clock=args.clock, realtime_priority=args.realtime_priority,
                          cpu_latency_us=args.cpu_latency_us, split_size_mb=args.split_size,
                          split_duration_s=args.split_duration, record_images=not args.skip_images,

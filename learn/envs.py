@@ -1,7 +1,8 @@
 """Gymnasium environments over the SAPIEN twin, one per task (``twincell/PickPlace-v0`` and so on).
 
 ``mode="adaptive"`` is the paper's method: while D_ro > D_T the geometry planner moves the arm and the
-policy is not asked; the agent acts only once D_ro ≤ D_T, and an agent step carries every cell step
+policy is not asked (within ``task_zone`` of the stage's manipulation point the switch distance is D_F,
+see ``planning.adaptive``); the agent acts only once D_ro is at or below it, and an agent step carries every cell step
 (and every reward) until it is asked again — a semi-MDP over the cell. ``mode="pure"``: the policy
 acts on every cell step. Either way ``info["cell_steps"]`` counts the cell's steps honestly: a geometry
 step is a step of the cell. Success or collision terminates; 1,500 cell steps truncate (overtime).
@@ -16,7 +17,7 @@ import numpy as np
 
 from learn.control import ACT_DIM, OBS_DIM, GeometryController, JointMotion, observation, rl_goal
 from learn.reward import RewardConfig, StepEvents, reward_terms
-from planning.adaptive import Mode, choose_mode
+from planning.adaptive import TASK_ZONE, Mode, choose_mode
 from twin.cell import Cell, CellConfig, CellState
 from twin.tasks import TASKS
 from twincell.errors import ConfigError, UnknownNameError, check_keys
@@ -37,7 +38,8 @@ TRAIN_SEED_LIMIT = 2**30
 
 @dataclass(frozen=True)
 class EnvConfig:
-    """Defaults are the paper's final configuration: D_T = 0.29 m, D_F = 0.18 m, D_S = 0.037."""
+    """Defaults are the paper's final configuration: D_T = 0.29 m, D_F = 0.18 m, D_S = 0.037, with the
+    task zone of ``planning.adaptive`` (``task_zone=0``: the paper's switch on D_T alone)."""
 
     task: str = "pick_place"
     mode: str = "adaptive"
@@ -45,6 +47,7 @@ class EnvConfig:
     motion: str = "1d"
     d_t: float = 0.29
     d_s: float = 0.037
+    task_zone: float = TASK_ZONE
     distance_noise: float = 0.005  # D_n, metres
     max_steps: int = 1500
     reward: RewardConfig = field(default_factory=RewardConfig)
@@ -58,6 +61,9 @@ class EnvConfig:
             raise ConfigError(f"D_T must be a switch distance in metres in (0, 2), got {self.d_t!r}")
         if not 0 < self.d_s <= 0.1:
             raise ConfigError(f"D_S must be a step size in (0, 0.1], got {self.d_s!r}")
+        if not 0 <= self.task_zone < 2:
+            raise ConfigError(f"task_zone must be a radius in metres in [0, 2) (0: the paper's switch), "
+                              f"got {self.task_zone!r}")
         if self.max_steps < 1:
             raise ConfigError(f"max_steps must be at least 1, got {self.max_steps}")
 
@@ -118,10 +124,11 @@ class TwinCellEnv(gym.Env):
     def _mode(self) -> Mode:
         if self.config.mode == "pure":
             return Mode.RL
-        return choose_mode(self._state.d_ro, self.config.d_t)
+        s, c = self._state, self.config
+        return choose_mode(s.d_ro, c.d_t, s.stage, s.d_gt, s.d_gp, c.reward.d_f, c.task_zone)
 
     def _geometry_until_rl(self) -> tuple[float, bool, bool]:
-        """Let the geometry planner drive while D_ro > D_T."""
+        """Let the geometry planner drive while D_ro is above the switch distance."""
         total, terminated, truncated = 0.0, False, False
         while not (terminated or truncated) and self._mode() is Mode.GEOMETRY:
             goal, gripper_open, _ = self._geometry.command(self._state)

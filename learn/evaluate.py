@@ -23,7 +23,7 @@ def eval_seeds(seed: int, episodes: int) -> list[int]:
 
 
 def run_policy_episode(env: TwinCellEnv, policy, cell_seed: int, stochastic: bool = True) -> EpisodeOutcome:
-    """One whole episode: the geometry planner while D_ro > D_T (adaptive) and the policy otherwise; the
+    """One whole episode: the geometry planner while D_ro is above the switch distance (adaptive) and the policy otherwise; the
     policy's action noise comes from a generator seeded by the episode."""
     import numpy as np
 
@@ -82,6 +82,7 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
     from learn.control import GeometryController, observation_batch, rl_goal_batch
     from learn.kinematic_cell import KinematicCell
     from learn.policy import load_policy
+    from planning.adaptive import geometry_mask
 
     policy = load_policy(policy_path, config.task)
     seeds = np.array(eval_seeds(seed, episodes))
@@ -102,7 +103,8 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
         action = action + std * rng.normal(size=action.shape)
         action = np.clip(action, -1, 1)
         goal, grip = rl_goal_batch(s.tcp_pose, action, config.d_s, cell.grasp_task & (s.stage == 3), s.d_gt)
-        geometry = (s.d_ro > config.d_t) if config.mode == "adaptive" else np.zeros(episodes, bool)
+        geometry = geometry_mask(s.d_ro, config.d_t, s.stage, s.d_gt, s.d_gp, config.reward.d_f, config.task_zone) \
+            if config.mode == "adaptive" else np.zeros(episodes, bool)
         for i in np.flatnonzero(geometry & ~done):
             goal[i], grip[i], _ = controllers[i].command_from(s.tcp_pose[i], s.grasp_pose[i], s.goal_position[i],
                                                               s.stage[i])

@@ -16,6 +16,7 @@ from learn.control import ACT_DIM, OBS_DIM, GeometryController, observation_batc
 from learn.envs import TRAIN_SEED_LIMIT, EnvConfig
 from learn.kinematic_cell import BatchState, KinematicCell
 from learn.reward import StepEvents, reward_terms
+from planning.adaptive import geometry_mask
 
 __all__ = ["FastVecEnv", "ShardedVecEnv"]
 
@@ -73,12 +74,14 @@ class FastVecEnv(_WholeVecEnv):
         return state.success | state.collided | (state.step >= self.config.max_steps)
 
     def _geometry(self, rows: np.ndarray, state: BatchState, reward: np.ndarray) -> BatchState:
-        """Geometry steps for ``rows`` while D_ro > D_T (all of an episode in no-RL modes never happens:
+        """Geometry steps for ``rows`` while D_ro is above the switch distance (all of an episode in no-RL modes never happens:
         in pure mode the policy acts on every step)."""
         if self.config.mode == "pure":
             return state
         while True:
-            geo = rows & ~self._finished(state) & (state.d_ro > self.config.d_t)
+            c = self.config
+            geo = rows & ~self._finished(state) & geometry_mask(state.d_ro, c.d_t, state.stage, state.d_gt, state.d_gp,
+                                                                c.reward.d_f, c.task_zone)
             if not geo.any():
                 return state
             goal = np.repeat(np.eye(4)[None], self.num_envs, axis=0)

@@ -1,6 +1,7 @@
 """The planner core: the adaptive planner of the paper on the twin's view of the cell, exactly as
-``learn.envs.TwinCellEnv`` runs it in training and evaluation. While D_ro > D_T the geometry planner
-takes a straight Cartesian step toward the stage's goal; otherwise the policy acts (Eq. 5 in, Eq. 6
+``learn.envs.TwinCellEnv`` runs it in training and evaluation. While D_ro > D_T (D_F within the task
+zone, ``planning.adaptive``) the geometry planner takes a straight Cartesian step toward the stage's
+goal; otherwise the policy acts (Eq. 5 in, Eq. 6
 out, through the same safety envelope). Either goal goes through the closed-form IK with the joint
 speed limit. A safety halt, or a target not yet seen, holds the arm where it is.
 
@@ -19,7 +20,7 @@ from capture.cores.convert import Output, Sequencer, from_matrix, header, matrix
 from capture.messages import EpisodeEvent, PlannerDecision, PlannerMode, RobotCommand, RobotState, TwinState, topic_key
 from learn.control import GeometryController, JointMotion, observation, rl_goal
 from learn.reward import RewardConfig, StepEvents, reward_terms
-from planning.adaptive import Mode, choose_mode
+from planning.adaptive import TASK_ZONE, Mode, choose_mode, switch_distance
 from twin.tasks import TASKS
 from twincell.errors import ConfigError, UnknownNameError
 
@@ -31,13 +32,16 @@ PLANNER_MODES = ("adaptive", "pure", "geometry")
 @dataclass(frozen=True)
 class PlannerConfig:
     """``mode``: adaptive (the paper's method), pure (the policy always) or geometry (never the policy).
-    ``policy``: a policy file; None takes the shipped policy of the task (not needed in geometry mode)."""
+    ``policy``: a policy file; None takes the shipped policy of the task (not needed in geometry mode).
+    ``task_zone``: the radius about the stage's manipulation point within which D_F replaces D_T as the
+    switch distance (0: the paper's switch on D_T alone)."""
 
     cell: str = "cell0"
     task: str = "pick_place"
     mode: str = "adaptive"
     d_t: float = 0.29
     d_s: float = 0.037
+    task_zone: float = TASK_ZONE
     policy: str | None = None
     stochastic: bool = True
     reward: RewardConfig = field(default_factory=RewardConfig)
@@ -51,6 +55,9 @@ class PlannerConfig:
             raise ConfigError(f"D_T must be a switch distance in metres in (0, 2), got {self.d_t!r}")
         if not 0 < self.d_s <= 0.1:
             raise ConfigError(f"D_S must be a step size in (0, 0.1], got {self.d_s!r}")
+        if not 0 <= self.task_zone < 2:
+            raise ConfigError(f"task_zone must be a radius in metres in [0, 2) (0: the paper's switch), "
+                              f"got {self.task_zone!r}")
 
 
 @dataclass(frozen=True)
@@ -112,8 +119,10 @@ class PlannerCore:
         view = _view(t)
         q_now = np.asarray(r.joint_positions, float)
         reward = self._reward(t)
-        decision = PlannerDecision(step=r.step, stage=view.stage, d_ro=view.d_ro, d_t=self.config.d_t, reward=reward,
-                                   reachable=True)
+        c = self.config
+        d_switch = switch_distance(c.d_t, view.stage, view.d_gt, view.d_gp, c.reward.d_f, c.task_zone)
+        decision = PlannerDecision(step=r.step, stage=view.stage, d_ro=view.d_ro, d_t=d_switch, reward=reward,
+                                   reachable=True, task_zone=d_switch != c.d_t)
         hold_reason = (t.halt_reason or "safety halt") if t.halt else \
             None if t.target_seen else "waiting for perception to see the target"
         gripper_open = r.gripper_open
@@ -123,7 +132,7 @@ class PlannerCore:
             self.joints = JointMotion()  # a halted move is not carried on afterwards
         else:
             mode = Mode.RL if self.config.mode == "pure" else Mode.GEOMETRY if self.config.mode == "geometry" \
-                else choose_mode(view.d_ro, self.config.d_t)
+                else choose_mode(view.d_ro, d_switch)
             if mode is Mode.GEOMETRY:
                 goal, gripper_open, phase = self.geometry.command_from(view.tcp_pose, view.grasp_pose,
                                                                        view.goal_position, view.stage)

@@ -35,8 +35,8 @@ def twin_config(settings: SessionSettings) -> TwinConfig:
 
 
 def planner_config(settings: SessionSettings, **changes) -> PlannerConfig:
-    """The planner's configuration; ``changes`` override planner fields (``d_t``, ``d_s``, ``mode``,
-    ``policy``): replay's what-if."""
-    p = {**settings.planner, **changes}
+    """The planner's configuration; ``changes`` override planner fields (``d_t``, ``d_s``, ``task_zone``,
+    ``mode``, ``policy``): replay's what-if. A log from before the task zone ran the paper's switch."""
+    p = {"task_zone": 0.0, **settings.planner, **changes}
     reward = RewardConfig(**p.pop("reward", {}))
     return PlannerConfig(cell=cell_name(settings), task=settings.task, reward=reward, **p)

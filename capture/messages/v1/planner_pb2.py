@@ -25,15 +25,15 @@ _sym_db = _symbol_database.Default()
 from capture.messages.v1 import header_pb2 as capture_dot_messages_dot_v1_dot_header__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n!capture/messages/v1/planner.proto\x12\x0btwincell.v1\x1a capture/messages/v1/header.proto\"\xaa\x02\n\x0fPlannerDecision\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.twincell.v1.Header\x12\x0c\n\x04step\x18\x02 \x01(\x04\x12&\n\x04mode\x18\x03 \x01(\x0e\x32\x18.twincell.v1.PlannerMode\x12\r\n\x05stage\x18\x04 \x01(\r\x12\x0c\n\x04\x64_ro\x18\x05 \x01(\x01\x12\x0b\n\x03\x64_t\x18\x06 \x01(\x01\x12\x13\n\x0bobservation\x18\x07 \x03(\x02\x12\x0e\n\x06\x61\x63tion\x18\x08 \x03(\x02\x12\r\n\x05phase\x18\t \x01(\t\x12&\n\x08tcp_goal\x18\n \x01(\x0b\x32\x14.twincell.v1.Matrix4\x12\x11\n\treachable\x18\x0b \x01(\x08\x12\x0e\n\x06reward\x18\x0c \x01(\x01\x12\x13\n\x0bhalt_reason\x18\r \x01(\t*r\n\x0bPlannerMode\x12\x1c\n\x18PLANNER_MODE_UNSPECIFIED\x10\x00\x12\x19\n\x15PLANNER_MODE_GEOMETRY\x10\x01\x12\x13\n\x0fPLANNER_MODE_RL\x10\x02\x12\x15\n\x11PLANNER_MODE_HALT\x10\x03\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n!capture/messages/v1/planner.proto\x12\x0btwincell.v1\x1a capture/messages/v1/header.proto\"\xbd\x02\n\x0fPlannerDecision\x12#\n\x06header\x18\x01 \x01(\x0b\x32\x13.twincell.v1.Header\x12\x0c\n\x04step\x18\x02 \x01(\x04\x12&\n\x04mode\x18\x03 \x01(\x0e\x32\x18.twincell.v1.PlannerMode\x12\r\n\x05stage\x18\x04 \x01(\r\x12\x0c\n\x04\x64_ro\x18\x05 \x01(\x01\x12\x0b\n\x03\x64_t\x18\x06 \x01(\x01\x12\x13\n\x0bobservation\x18\x07 \x03(\x02\x12\x0e\n\x06\x61\x63tion\x18\x08 \x03(\x02\x12\r\n\x05phase\x18\t \x01(\t\x12&\n\x08tcp_goal\x18\n \x01(\x0b\x32\x14.twincell.v1.Matrix4\x12\x11\n\treachable\x18\x0b \x01(\x08\x12\x0e\n\x06reward\x18\x0c \x01(\x01\x12\x13\n\x0bhalt_reason\x18\r \x01(\t\x12\x11\n\ttask_zone\x18\x0e \x01(\x08*r\n\x0bPlannerMode\x12\x1c\n\x18PLANNER_MODE_UNSPECIFIED\x10\x00\x12\x19\n\x15PLANNER_MODE_GEOMETRY\x10\x01\x12\x13\n\x0fPLANNER_MODE_RL\x10\x02\x12\x15\n\x11PLANNER_MODE_HALT\x10\x03\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'capture.messages.v1.planner_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_PLANNERMODE']._serialized_start=385
-  _globals['_PLANNERMODE']._serialized_end=499
+  _globals['_PLANNERMODE']._serialized_start=404
+  _globals['_PLANNERMODE']._serialized_end=518
   _globals['_PLANNERDECISION']._serialized_start=85
-  _globals['_PLANNERDECISION']._serialized_end=383
+  _globals['_PLANNERDECISION']._serialized_end=402
 # @@protoc_insertion_point(module_scope)

@@ -20,7 +20,7 @@ PLANNER_MODE_RL: PlannerMode
 PLANNER_MODE_HALT: PlannerMode
 
 class PlannerDecision(_message.Message):
-    __slots__ = ("header", "step", "mode", "stage", "d_ro", "d_t", "observation", "action", "phase", "tcp_goal", "reachable", "reward", "halt_reason")
+    __slots__ = ("header", "step", "mode", "stage", "d_ro", "d_t", "observation", "action", "phase", "tcp_goal", "reachable", "reward", "halt_reason", "task_zone")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     STEP_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
@@ -34,6 +34,7 @@ class PlannerDecision(_message.Message):
     REACHABLE_FIELD_NUMBER: _ClassVar[int]
     REWARD_FIELD_NUMBER: _ClassVar[int]
     HALT_REASON_FIELD_NUMBER: _ClassVar[int]
+    TASK_ZONE_FIELD_NUMBER: _ClassVar[int]
     header: _header_pb2.Header
     step: int
     mode: PlannerMode
@@ -47,4 +48,5 @@ class PlannerDecision(_message.Message):
     reachable: bool
     reward: float
     halt_reason: str
-    def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., step: _Optional[int] = ..., mode: _Optional[_Union[PlannerMode, str]] = ..., stage: _Optional[int] = ..., d_ro: _Optional[float] = ..., d_t: _Optional[float] = ..., observation: _Optional[_Iterable[float]] = ..., action: _Optional[_Iterable[float]] = ..., phase: _Optional[str] = ..., tcp_goal: _Optional[_Union[_header_pb2.Matrix4, _Mapping]] = ..., reachable: _Optional[bool] = ..., reward: _Optional[float] = ..., halt_reason: _Optional[str] = ...) -> None: ...
+    task_zone: bool
+    def __init__(self, header: _Optional[_Union[_header_pb2.Header, _Mapping]] = ..., step: _Optional[int] = ..., mode: _Optional[_Union[PlannerMode, str]] = ..., stage: _Optional[int] = ..., d_ro: _Optional[float] = ..., d_t: _Optional[float] = ..., observation: _Optional[_Iterable[float]] = ..., action: _Optional[_Iterable[float]] = ..., phase: _Optional[str] = ..., tcp_goal: _Optional[_Union[_header_pb2.Matrix4, _Mapping]] = ..., reachable: _Optional[bool] = ..., reward: _Optional[float] = ..., halt_reason: _Optional[str] = ..., task_zone: _Optional[bool] = ...) -> None: ...
