@@ -73,7 +73,7 @@ def main() -> None:
                 for t in TASKS}
     final = {"params": best["params"], "iteration": best["number"], "kinematic": {}, "twin": {}}
     for task in TASKS:
-        env = EnvConfig(task=task, d_t=best["params"]["D_T"], d_s=best["params"]["D_S"],
+        env = EnvConfig(task=task, d_t=best["params"]["D_T"], d_s=best["params"]["D_S"], task_zone=config.task_zone,
                         reward=RewardConfig(d_f=best["params"]["D_F"]))
         final["kinematic"][task] = evaluate_kinematic(policies[task], env, episodes=args.episodes,
                                                       seed=args.final_seed)
@@ -82,7 +82,7 @@ def main() -> None:
     twin_start = time.perf_counter()
     if not args.skip_twin:
         for task in TASKS:
-            env = EnvConfig(task=task, d_t=best["params"]["D_T"], d_s=best["params"]["D_S"],
+            env = EnvConfig(task=task, d_t=best["params"]["D_T"], d_s=best["params"]["D_S"], task_zone=config.task_zone,
                             reward=RewardConfig(d_f=best["params"]["D_F"]))
             final["twin"][task] = evaluate(policies[task], env, episodes=args.episodes, seed=args.final_seed,
                                            workers=1, progress=False)

@@ -17,7 +17,7 @@ import numpy as np
 
 from learn.control import ACT_DIM, OBS_DIM, GeometryController, JointMotion, observation, rl_goal
 from learn.reward import RewardConfig, StepEvents, reward_terms
-from planning.adaptive import TASK_ZONE, Mode, choose_mode
+from planning.adaptive import TASK_ZONE, DroHistory, Mode, choose_mode
 from twin.cell import Cell, CellConfig, CellState
 from twin.tasks import TASKS
 from twincell.errors import ConfigError, UnknownNameError, check_keys
@@ -32,6 +32,7 @@ ENV_IDS = {
     "button_press": "twincell/ButtonPress-v0",
     "cube_push": "twincell/CubePush-v0",
 }
+_ONE = np.ones(1, bool)  # the one cell of a DroHistory
 # Training episodes draw their cell seeds below this bound; evaluation seeds start at it, so the two never overlap.
 TRAIN_SEED_LIMIT = 2**30
 
@@ -111,6 +112,7 @@ class TwinCellEnv(gym.Env):
             self._ik_failures += 1
         state = self.cell.step(q, gripper_open)
         self._state = state
+        self._d_ro.push(_ONE, np.array([state.d_ro]))
         self._cell_steps += 1
         events = StepEvents(collided=state.collided and not before.collided,
                             arrived=state.stage >= 2 and before.stage == 1,
@@ -125,7 +127,8 @@ class TwinCellEnv(gym.Env):
         if self.config.mode == "pure":
             return Mode.RL
         s, c = self._state, self.config
-        return choose_mode(s.d_ro, c.d_t, s.stage, s.d_gt, s.d_gp, c.reward.d_f, c.task_zone)
+        return choose_mode(s.d_ro, c.d_t, s.stage, s.d_gt, s.d_gp, c.reward.d_f, c.task_zone,
+                           float(self._d_ro.closing()[0]))
 
     def _geometry_until_rl(self) -> tuple[float, bool, bool]:
         """Let the geometry planner drive while D_ro is above the switch distance."""
@@ -144,6 +147,8 @@ class TwinCellEnv(gym.Env):
         while True:
             self.episode_seed = int(options.get("cell_seed", self.np_random.integers(TRAIN_SEED_LIMIT)))
             self._state = self.cell.reset(self.episode_seed)
+            self._d_ro = DroHistory()
+            self._d_ro.reset(_ONE, np.array([self._state.d_ro]))
             self._geometry = GeometryController(self.config.task, self.config.d_s)
             self._joints = JointMotion()
             self._cell_steps = self._geometry_steps = self._ik_failures = 0

@@ -23,8 +23,8 @@ def eval_seeds(seed: int, episodes: int) -> list[int]:
 
 
 def run_policy_episode(env: TwinCellEnv, policy, cell_seed: int, stochastic: bool = True) -> EpisodeOutcome:
-    """One whole episode: the geometry planner while D_ro is above the switch distance (adaptive) and the policy otherwise; the
-    policy's action noise comes from a generator seeded by the episode."""
+    """One whole episode: the geometry planner while D_ro is above the switch distance (adaptive) and
+    the policy otherwise; the policy's action noise comes from a generator seeded by the episode."""
     import numpy as np
 
     rng = np.random.default_rng(cell_seed) if stochastic else None
@@ -82,7 +82,7 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
     from learn.control import GeometryController, observation_batch, rl_goal_batch
     from learn.kinematic_cell import KinematicCell
     from learn.policy import load_policy
-    from planning.adaptive import geometry_mask
+    from planning.adaptive import DroHistory, geometry_mask
 
     policy = load_policy(policy_path, config.task)
     seeds = np.array(eval_seeds(seed, episodes))
@@ -96,6 +96,8 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
     rng = np.random.default_rng(seed)
     std = np.asarray(policy.meta.get("action_std", np.zeros(7))) if stochastic else np.zeros(7)
     s = cell.observe()
+    d_ro = DroHistory(episodes)
+    d_ro.reset(~done, s.d_ro)
     while not done.all():
         obs = observation_batch(s.tcp_pose, s.grasp_pose, s.obstacle_pose, s.goal_position, s.d_ro, s.d_gt, s.d_gp)
         with torch.no_grad():
@@ -103,13 +105,14 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
         action = action + std * rng.normal(size=action.shape)
         action = np.clip(action, -1, 1)
         goal, grip = rl_goal_batch(s.tcp_pose, action, config.d_s, cell.grasp_task & (s.stage == 3), s.d_gt)
-        geometry = geometry_mask(s.d_ro, config.d_t, s.stage, s.d_gt, s.d_gp, config.reward.d_f, config.task_zone) \
-            if config.mode == "adaptive" else np.zeros(episodes, bool)
+        geometry = geometry_mask(s.d_ro, config.d_t, s.stage, s.d_gt, s.d_gp, config.reward.d_f, config.task_zone,
+                                 d_ro.closing()) if config.mode == "adaptive" else np.zeros(episodes, bool)
         for i in np.flatnonzero(geometry & ~done):
             goal[i], grip[i], _ = controllers[i].command_from(s.tcp_pose[i], s.grasp_pose[i], s.goal_position[i],
                                                               s.stage[i])
         cell.step(~done, goal, grip)
         s = cell.observe(~done)
+        d_ro.push(~done, s.d_ro)
         finished = ~done & (s.success | s.collided | (s.step >= config.max_steps))
         for i in np.flatnonzero(finished):
             outcomes[i] = EpisodeOutcome(task=config.task, seed=int(seeds[i]), steps=int(s.step[i]),

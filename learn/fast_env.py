@@ -16,7 +16,7 @@ from learn.control import ACT_DIM, OBS_DIM, GeometryController, observation_batc
 from learn.envs import TRAIN_SEED_LIMIT, EnvConfig
 from learn.kinematic_cell import BatchState, KinematicCell
 from learn.reward import StepEvents, reward_terms
-from planning.adaptive import geometry_mask
+from planning.adaptive import DroHistory, geometry_mask
 
 __all__ = ["FastVecEnv", "ShardedVecEnv"]
 
@@ -40,7 +40,7 @@ class _WholeVecEnv(VecEnv):
 
 class FastVecEnv(_WholeVecEnv):
     """``num_envs`` kinematic cells; each agent step runs the policy's cell step and then the geometry
-    planner's steps until D_ro ≤ D_T again (adaptive mode), counting every cell step."""
+    planner's steps until D_ro is at or below the switch distance again (adaptive mode), counting every cell step."""
 
     def __init__(self, config: EnvConfig, num_envs: int = 16, seed: int = 0) -> None:
         self.config = config
@@ -52,6 +52,7 @@ class FastVecEnv(_WholeVecEnv):
                          spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32))
         self._episode_seeds = np.random.default_rng(seed)
         self.controllers = [GeometryController(config.task, config.d_s) for _ in range(num_envs)]
+        self.d_ro = DroHistory(num_envs)
         self.returns = np.zeros(num_envs)
         self.cell_steps = np.zeros(num_envs, int)
         self.skipped_episodes = 0
@@ -62,6 +63,7 @@ class FastVecEnv(_WholeVecEnv):
                  reward: np.ndarray) -> BatchState:
         self.cell.step(rows, goal, gripper_open)
         after = self.cell.observe(rows)
+        self.d_ro.push(rows, after.d_ro)
         events = StepEvents(collided=after.collided & ~before.collided,
                             arrived=(after.stage >= 2) & (before.stage == 1),
                             manipulated=(after.stage == 3) & (before.stage < 3), finished=after.success)
@@ -74,14 +76,14 @@ class FastVecEnv(_WholeVecEnv):
         return state.success | state.collided | (state.step >= self.config.max_steps)
 
     def _geometry(self, rows: np.ndarray, state: BatchState, reward: np.ndarray) -> BatchState:
-        """Geometry steps for ``rows`` while D_ro is above the switch distance (all of an episode in no-RL modes never happens:
-        in pure mode the policy acts on every step)."""
+        """Geometry steps for ``rows`` while D_ro is above the switch distance (none in pure mode: there
+        the policy acts on every step)."""
         if self.config.mode == "pure":
             return state
         while True:
             c = self.config
             geo = rows & ~self._finished(state) & geometry_mask(state.d_ro, c.d_t, state.stage, state.d_gt, state.d_gp,
-                                                                c.reward.d_f, c.task_zone)
+                                                                c.reward.d_f, c.task_zone, self.d_ro.closing())
             if not geo.any():
                 return state
             goal = np.repeat(np.eye(4)[None], self.num_envs, axis=0)
@@ -102,7 +104,9 @@ class FastVecEnv(_WholeVecEnv):
                 self.controllers[i] = GeometryController(self.config.task, self.config.d_s)
             self.returns[rows] = 0.0
             self.cell_steps[rows] = 0
-            state = self._geometry(rows, self.cell.observe(rows), np.zeros(self.num_envs))
+            state = self.cell.observe(rows)
+            self.d_ro.reset(rows, state.d_ro)
+            state = self._geometry(rows, state, np.zeros(self.num_envs))
             rows = rows & self._finished(state)
             self.skipped_episodes += int(rows.sum())
         return state

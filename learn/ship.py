@@ -34,11 +34,13 @@ def _run(cmd: list[str]) -> dict:
 
 def ship(task: str, runs: Path, kinematic_steps: int, twin_steps: int, episodes: int, seed: int) -> dict:
     twincell = [sys.executable, "-m", "twincell.cli"]
+    # Trained on the paper's switch (the policy is asked whenever D_ro <= D_T, near the target too), as
+    # the shipped files were; evaluated, like every session, with the task zone.
     pre = ["train", "--task", task, "--backend", "kinematic", "--steps", str(kinematic_steps), "--seed", str(seed),
-           "-o", str(runs / f"{task}_kinematic"), "--json"]
+           "--task-zone", "0", "-o", str(runs / f"{task}_kinematic"), "--json"]
     pre_summary = _run(twincell + pre)
     fine = ["train", "--task", task, "--backend", "twin", "--steps", str(twin_steps), "--seed", str(seed),
-            "--init", str(runs / f"{task}_kinematic" / "policy.policy"), "-o", str(runs / task), "--json"]
+            "--task-zone", "0", "--init", str(runs / f"{task}_kinematic" / "policy.policy"), "-o", str(runs / task), "--json"]
     fine_summary = _run(twincell + fine) if twin_steps > 0 else None
     final = runs / task / "policy.policy" if fine_summary else runs / f"{task}_kinematic" / "policy.policy"
     POLICY_DIR.mkdir(parents=True, exist_ok=True)

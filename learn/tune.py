@@ -152,6 +152,9 @@ class TuneConfig:
     obstacle: str = "plate"
     motion: str = "1d"
     n_envs: int = 64
+    # The switch trials train and score on: the paper's (0), as the BO of §3.5 tuned it; a positive
+    # radius tunes D_T, D_F, D_S for the task zone of ``planning.adaptive`` instead.
+    task_zone: float = 0.0
 
     def __post_init__(self) -> None:
         tasks = tuple(self.tasks)
@@ -296,6 +299,7 @@ class TrialSpec:
     obstacle: str = "plate"
     motion: str = "1d"
     n_envs: int = 64
+    task_zone: float = 0.0
     init: dict[str, str] = field(default_factory=dict)
 
 
@@ -318,7 +322,7 @@ def train_and_evaluate(spec: TrialSpec) -> dict:
     per_task, policies, train_steps, eval_steps, wall = {}, {}, 0, 0, 0.0
     for task in spec.tasks:
         env = EnvConfig(task=task, obstacle=spec.obstacle, motion=spec.motion, d_t=spec.params["D_T"],
-                        d_s=spec.params["D_S"], reward=RewardConfig(d_f=spec.params["D_F"]))
+                        d_s=spec.params["D_S"], task_zone=spec.task_zone, reward=RewardConfig(d_f=spec.params["D_F"]))
         config = TrainConfig(env=env, steps=spec.steps, seed=spec.seed, n_envs=spec.n_envs,
                              checkpoint_every=spec.steps + 1, init=spec.init.get(task))
         summary = train(config, Path(spec.out_dir) / task, progress=False, command="twincell tune")
@@ -335,7 +339,8 @@ def train_and_evaluate(spec: TrialSpec) -> dict:
 def _specs(config: TuneConfig, params: dict, iteration: int, root: Path) -> tuple[TrialSpec, TrialSpec | None]:
     """The trial's first stage and, for multi-fidelity, the continuation (``init`` filled in later)."""
     base = dict(params=params, iteration=iteration, tasks=config.tasks, episodes=config.episodes,
-                eval_seed=config.eval_seed, obstacle=config.obstacle, motion=config.motion, n_envs=config.n_envs)
+                eval_seed=config.eval_seed, obstacle=config.obstacle, motion=config.motion, n_envs=config.n_envs,
+                task_zone=config.task_zone)
     folder = root / f"iter_{iteration:03d}"
     if config.short_steps is None:
         return TrialSpec(stage="full", seed=derived_seed(config.seed, iteration, 0), steps=config.steps,

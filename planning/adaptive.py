@@ -8,6 +8,10 @@ drifting plate kept within D_T of it (the 2D overtimes). The task zone closes th
 manipulating, D_gt; the goal while executing, D_gp) the switch distance is the reward's safety distance
 D_F instead of D_T, i.e. the straight line is kept there until the obstacle is as close as the policy
 was trained to be penalised for (Eq. 11). ``task_zone = 0`` is the paper's rule.
+
+An obstacle closing in at speed v gets v·CLOSING_HORIZON more (up to D_T): at the grasp the arm is
+low among the fixtures, where the policy may only rise straight up, and it must hand over while there
+is still time to leave the plate's path (a plate coming at 10 cm/s hands over at D_T as before).
 """
 
 from __future__ import annotations
@@ -16,9 +20,12 @@ from enum import Enum
 
 import numpy as np
 
-__all__ = ["Mode", "choose_mode", "switch_distance", "geometry_mask", "TASK_ZONE"]
+__all__ = ["Mode", "choose_mode", "switch_distance", "geometry_mask", "DroHistory", "TASK_ZONE", "CLOSING_HORIZON"]
 
 TASK_ZONE = 0.15  # m: the task zone's radius about the grasp (stages 1-2) or the goal (stage 3)
+CLOSING_HORIZON = 1.0  # s: how far ahead the task zone looks at an obstacle closing in
+CLOSING_WINDOW = 6  # control steps of D_ro its closing speed is fitted over (0.3 s at 20 Hz)
+CONTROL_DT = 0.05  # s: one control step (the cell's 20 Hz)
 _EXECUTING = 3  # twin.tasks.Stage.EXECUTING (planning/ does not import the twin)
 
 
@@ -36,24 +43,54 @@ def _check(d_t: float, d_f: float, task_zone: float) -> None:
         raise ValueError(f"task_zone must be a radius in metres, >= 0 (0: the paper's switch), got {task_zone!r}")
 
 
-def switch_distance(d_t: float, stage=0, d_gt=np.inf, d_gp=np.inf, d_f: float = 0.18, task_zone: float = 0.0):
-    """The switch distance in force: D_T, or min(D_F, D_T) within ``task_zone`` of the stage's
-    manipulation point. Broadcasts over arrays of stages and distances (many cells at once)."""
+def switch_distance(d_t: float, stage=0, d_gt=np.inf, d_gp=np.inf, d_f: float = 0.18, task_zone: float = 0.0,
+                    closing=0.0):
+    """The switch distance in force: D_T, or D_F + ``closing``·CLOSING_HORIZON (at most D_T) within
+    ``task_zone`` of the stage's manipulation point; ``closing`` is the speed (m/s, >= 0) at which D_ro
+    is falling. Broadcasts over arrays of stages and distances (many cells at once)."""
     _check(d_t, d_f, task_zone)
     d_task = np.where(np.asarray(stage) >= _EXECUTING, d_gp, d_gt)
     near = d_task < task_zone
-    out = np.where(near, min(d_f, d_t), d_t)
+    out = np.where(near, np.minimum(d_t, d_f + np.maximum(0.0, closing) * CLOSING_HORIZON), d_t)
     return float(out) if out.ndim == 0 else out
 
 
 def geometry_mask(d_ro, d_t: float, stage=0, d_gt=np.inf, d_gp=np.inf, d_f: float = 0.18,
-                  task_zone: float = 0.0) -> np.ndarray:
+                  task_zone: float = 0.0, closing=0.0) -> np.ndarray:
     """True where the geometry planner drives: D_ro above the switch distance in force."""
-    return np.asarray(d_ro) > switch_distance(d_t, stage, d_gt, d_gp, d_f, task_zone)
+    return np.asarray(d_ro) > switch_distance(d_t, stage, d_gt, d_gp, d_f, task_zone, closing)
 
 
 def choose_mode(d_ro: float, d_t: float, stage: int = 0, d_gt: float = np.inf, d_gp: float = np.inf,
-                d_f: float = 0.18, task_zone: float = 0.0) -> Mode:
+                d_f: float = 0.18, task_zone: float = 0.0, closing: float = 0.0) -> Mode:
     """GEOMETRY while D_ro is above the switch distance in force (the straight line is safe to take), RL
     otherwise. With the defaults this is the paper's rule: D_ro > D_T."""
-    return Mode.GEOMETRY if bool(geometry_mask(d_ro, d_t, stage, d_gt, d_gp, d_f, task_zone)) else Mode.RL
+    return Mode.GEOMETRY if bool(geometry_mask(d_ro, d_t, stage, d_gt, d_gp, d_f, task_zone, closing)) else Mode.RL
+
+
+class DroHistory:
+    """The last CLOSING_WINDOW control steps' D_ro of ``n`` cells, and the speed at which it is falling
+    (a least-squares slope, so that the noise D_n on single readings averages out). An episode starts
+    with its first D_ro held (speed 0); an absent obstacle (D_ro infinite) counts as 10 m away."""
+
+    def __init__(self, n: int = 1) -> None:
+        self.values = np.zeros((n, CLOSING_WINDOW))
+        t = np.arange(CLOSING_WINDOW) * CONTROL_DT
+        self._weights = (t - t.mean()) / np.sum((t - t.mean()) ** 2)
+
+    @staticmethod
+    def _finite(d_ro) -> np.ndarray:
+        d = np.asarray(d_ro, float)
+        return np.where(np.isfinite(d), np.minimum(d, 10.0), 10.0)
+
+    def reset(self, rows: np.ndarray, d_ro: np.ndarray) -> None:
+        """New episodes in ``rows`` (a boolean mask over the cells) at their first D_ro (one per cell)."""
+        self.values[rows] = self._finite(d_ro)[rows][:, None]
+
+    def push(self, rows: np.ndarray, d_ro: np.ndarray) -> None:
+        """The D_ro (one per cell) after a control step of the cells in ``rows``."""
+        self.values[rows] = np.concatenate([self.values[rows][:, 1:], self._finite(d_ro)[rows][:, None]], axis=1)
+
+    def closing(self) -> np.ndarray:
+        """Metres per second at which each cell's D_ro is falling (0 where it is not)."""
+        return np.maximum(0.0, -(self.values @ self._weights))

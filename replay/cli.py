@@ -54,14 +54,14 @@ def add_replay_parsers(sub) -> None:
     p.add_argument("--cores", default="perception,twin,planner,plant",
                    help="which cores to re-run, comma-separated (default: all; perception needs the images)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="re-run with a changed planner parameter (D_T, D_S) or policy: a divergence is expected")
+                   help="re-run with a changed planner parameter (D_T, D_S, task_zone) or policy: a divergence is expected")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_run("replay.verify", "cmd_verify"))
 
     p = sub.add_parser("whatif", help="re-run each logged episode's world with other planner parameters")
     p.add_argument("log", type=_log_file)
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="D_T=0.2, D_S=0.03, mode=pure|adaptive|geometry (repeatable)")
+                   help="D_T=0.2, D_S=0.03, task_zone=0, mode=pure|adaptive|geometry (repeatable)")
     p.add_argument("--policy", help="another policy file")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_run("replay.whatif", "cmd_whatif"))

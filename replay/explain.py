@@ -112,10 +112,17 @@ def explain(path: str, at: float, episode: int | None = None) -> dict:
 def _why(d, twin) -> str:
     if d.mode == PlannerMode.PLANNER_MODE_HALT:
         return f"halted: {d.halt_reason}"
+    switch = f"{switch_name(d)} {d.d_t:.3f} m"
     if d.mode == PlannerMode.PLANNER_MODE_RL:
-        return f"D_ro {d.d_ro:.3f} m ≤ D_T {d.d_t:.3f} m: the policy acts"
+        return f"D_ro {d.d_ro:.3f} m ≤ {switch}: the policy acts"
     seen = "" if twin is None or twin.obstacle_seen or np.isfinite(twin.d_ro) else " (no obstacle seen yet)"
-    return f"D_ro {d.d_ro:.3f} m > D_T {d.d_t:.3f} m{seen}: a straight Cartesian step ({d.phase or 'move'})"
+    return f"D_ro {d.d_ro:.3f} m > {switch}{seen}: a straight Cartesian step ({d.phase or 'move'})"
+
+
+def switch_name(d) -> str:
+    """The switch distance a decision used: D_T, or the task zone's (D_F plus the obstacle's closing
+    speed times the horizon, ``planning.adaptive``)."""
+    return "the task zone's switch distance" if d.task_zone else "D_T"
 
 
 def cmd_explain(args: argparse.Namespace) -> int:

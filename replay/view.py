@@ -46,6 +46,7 @@ import numpy as np
 
 from capture.logfile import Damage, LogFormatError, LogMessage, LogReader
 from capture.messages import EpisodeOutcome, PlannerMode, split_key
+from replay.explain import switch_name
 from twincell.errors import ConfigError
 
 __all__ = ["ViewReport", "convert", "cell_blueprint", "open_viewer", "cmd_view", "TIMELINES", "STEP_BASE"]
@@ -479,8 +480,9 @@ class _Converter:
             if mode == "halt":
                 self.text("planner", f"step {msg.step}: halt: {msg.halt_reason or 'no reason given'}", "WARN")
             else:
-                why = (f"D_ro {msg.d_ro:.3f} m > D_T {msg.d_t:.3f} m" if mode == "geometry"
-                       else f"D_ro {msg.d_ro:.3f} m <= D_T {msg.d_t:.3f} m" if mode == "rl" else "")
+                switch = switch_name(msg)
+                why = (f"D_ro {msg.d_ro:.3f} m > {switch} {msg.d_t:.3f} m" if mode == "geometry"
+                       else f"D_ro {msg.d_ro:.3f} m <= {switch} {msg.d_t:.3f} m" if mode == "rl" else "")
                 self.text("planner", f"step {msg.step}: {before or 'start'} -> {mode} ({why})".replace(" ()", ""),
                           "DEBUG" if before not in (None, "halt") else "INFO")
         self.state("mode", mode)

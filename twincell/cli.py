@@ -125,7 +125,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def _add_planner_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=("adaptive", "pure"), default="adaptive",
-                   help="adaptive: geometry while D_ro > D_T, the policy otherwise; pure: the policy always")
+                   help="adaptive: geometry while D_ro > D_T (D_F in the task zone), the policy otherwise; pure: the "
+                        "policy always")
     p.add_argument("--d-t", type=float, default=0.29, help="switch distance D_T, metres (default 0.29)")
     p.add_argument("--d-f", type=float, default=0.18, help="safety distance D_F of the reward, metres (default 0.18)")
     p.add_argument("--d-s", type=float, default=0.037, help="step size D_S (default 0.037)")

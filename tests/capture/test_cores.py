@@ -136,6 +136,24 @@ def test_planner_holds_on_a_halt_and_until_the_target_is_seen():
     assert decision.message.mode == PlannerMode.PLANNER_MODE_HALT and "see the target" in decision.message.halt_reason
 
 
+def test_the_decision_names_the_switch_distance_in_force():
+    """Near the grasp the planner switches at D_F (the task zone) and says so; farther, or with
+    task_zone=0 (the paper's rule), at D_T."""
+    plant = PlantCore(PlantConfig(task="pick_place", camera=False))
+    out = plant.start_episode(0, 3)
+    robot = _by(out)["robot/state"]
+    for zone, d_gt, d_switch, mode in ((0.15, 0.10, 0.18, PlannerMode.PLANNER_MODE_GEOMETRY),
+                                       (0.15, 0.30, 0.29, PlannerMode.PLANNER_MODE_RL),
+                                       (0.0, 0.10, 0.29, PlannerMode.PLANNER_MODE_RL)):
+        planner = PlannerCore(PlannerConfig(task="pick_place", task_zone=zone))
+        planner.start_episode(out[0].message, 0)
+        state = _direct(plant.state, 0)
+        state.d_gt, state.d_ro = d_gt, 0.25
+        decision, _ = planner.decide((state, 1), (robot.message, robot.sequence))
+        assert decision.message.d_t == pytest.approx(d_switch) and decision.message.mode == mode
+        assert decision.message.task_zone == (d_switch < 0.29)
+
+
 @pytest.mark.render
 def test_perception_core_on_plant_frames(render_available):
     if not render_available:

@@ -140,10 +140,11 @@ def test_a_dead_node_is_reported_and_the_log_kept(tmp_path):
         pids.update(started)
         threading.Timer(3.0, lambda: os.kill(started["twin"], signal.SIGKILL)).start()
 
-    summary = run_session(SessionConfig(task="pick_place", episodes=1, record=str(log), ground_truth=True),
+    summary = run_session(SessionConfig(task="pick_place", episodes=5, record=str(log), ground_truth=True),
                           progress=lambda _: None, on_running=kill_twin)
     assert summary["failure"] and "twin" in summary["failure"]
-    assert summary["episodes"] == [] or summary["episodes"][-1]["outcome"] == "aborted"
+    # the session stopped with its twin: the episode in flight and the ones after it never finished
+    assert len(summary["episodes"]) < 5 and all(e["outcome"] in ("success", "aborted") for e in summary["episodes"])
     assert summary["recorder"] is not None and summary["recorder"]["messages"] > 0
     topics = {t for t, _, _ in _messages(log)}
     assert "twincell/cell0/robot/state" in topics and "twincell/cell0/stats/plant" in topics

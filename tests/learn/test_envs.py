@@ -37,6 +37,23 @@ def test_adaptive_mode_asks_the_policy_only_within_d_t_and_counts_geometry_steps
     assert info["mode"] == "rl" and (info["d_ro"] <= 0.29 or info["success"] or info["collision"] or info["overtime"])
 
 
+def test_the_task_zone_lets_the_arm_reach_a_target_a_lingering_plate_keeps_within_d_t():
+    """Evaluation episode 0 of drawer_open on 2D motion: the plate sweeps over the handle, 25-30 cm from
+    the arm for most of the episode. On the paper's switch the policy, which may not lower the gripper
+    below RL_FLOOR, holds it above the handle until time runs out; with the task zone the geometry
+    planner takes the handle while the plate is beyond D_F."""
+    from learn.evaluate import eval_seeds, run_policy_episode
+    from learn.policy import load_policy
+    from learn.shipped import shipped_policy
+
+    policy = load_policy(shipped_policy("drawer_open"), "drawer_open")
+    seed = eval_seeds(0, 1)[0]
+    paper = run_policy_episode(TwinCellEnv(EnvConfig(task="drawer_open", motion="2d", task_zone=0.0)), policy, seed)
+    zone = run_policy_episode(TwinCellEnv(EnvConfig(task="drawer_open", motion="2d")), policy, seed)
+    assert paper.overtime and not paper.collision
+    assert zone.success and zone.steps < 500
+
+
 def test_pure_mode_acts_on_every_cell_step():
     env = TwinCellEnv(EnvConfig(task="cube_push", mode="pure"))
     _, info = env.reset(seed=1)
@@ -63,6 +80,8 @@ def test_config_is_strict():
         EnvConfig.from_dict({"task": "pick_place", "dt": 0.2})
     with pytest.raises(ConfigError, match="D_T"):
         EnvConfig(d_t=-0.1)
+    with pytest.raises(ConfigError, match="task_zone"):
+        EnvConfig(task_zone=-0.1)
 
 
 def test_policy_avoidance_stays_out_of_the_fixtures():

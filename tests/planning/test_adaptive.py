@@ -1,8 +1,9 @@
 import math
 
+import numpy as np
 import pytest
 
-from planning.adaptive import Mode, choose_mode
+from planning.adaptive import Mode, choose_mode, geometry_mask, switch_distance
 
 
 def test_switch_hands_over_to_rl_at_d_t():
@@ -15,3 +16,30 @@ def test_switch_hands_over_to_rl_at_d_t():
 def test_switch_distance_must_be_positive():
     with pytest.raises(ValueError, match="D_T"):
         choose_mode(0.1, 0.0)
+
+
+def test_the_task_zone_keeps_the_straight_line_near_the_manipulation_until_d_f():
+    # Approaching (stage 1) 10 cm from the grasp, the plate 0.25 m away: inside D_T, outside D_F.
+    assert choose_mode(0.25, 0.29, stage=1, d_gt=0.10, d_f=0.18, task_zone=0.15) is Mode.GEOMETRY
+    assert choose_mode(0.25, 0.29, stage=1, d_gt=0.10, d_f=0.18, task_zone=0.0) is Mode.RL  # the paper's rule
+    assert choose_mode(0.25, 0.29, stage=1, d_gt=0.20, d_f=0.18, task_zone=0.15) is Mode.RL  # outside the zone
+    assert choose_mode(0.18, 0.29, stage=1, d_gt=0.10, d_f=0.18, task_zone=0.15) is Mode.RL  # at D_F: the policy
+    # Executing (stage 3), the zone is about the goal: D_gp counts and D_gt does not.
+    assert choose_mode(0.25, 0.29, stage=3, d_gt=0.0, d_gp=0.30, d_f=0.18, task_zone=0.15) is Mode.RL
+    assert choose_mode(0.25, 0.29, stage=3, d_gt=0.5, d_gp=0.05, d_f=0.18, task_zone=0.15) is Mode.GEOMETRY
+
+
+def test_the_switch_distance_broadcasts_over_cells_and_never_exceeds_d_t():
+    d = switch_distance(0.29, np.array([1, 2, 3, 3]), np.array([0.1, 0.3, 0.1, 0.1]), np.array([0.3, 0.3, 0.3, 0.1]),
+                        d_f=0.18, task_zone=0.15)
+    np.testing.assert_array_equal(d, [0.18, 0.29, 0.29, 0.18])
+    assert switch_distance(0.12, 1, 0.05, d_f=0.18, task_zone=0.15) == 0.12  # D_F > D_T: D_T stays
+    np.testing.assert_array_equal(geometry_mask(np.array([0.2, 0.2]), 0.29, 1, np.array([0.1, 0.2]), d_f=0.18,
+                                                task_zone=0.15), [True, False])
+
+
+def test_a_negative_task_zone_or_safety_distance_is_refused():
+    with pytest.raises(ValueError, match="task_zone"):
+        choose_mode(0.1, 0.29, task_zone=-0.1)
+    with pytest.raises(ValueError, match="D_F"):
+        choose_mode(0.1, 0.29, d_f=0.0)

@@ -28,10 +28,11 @@ def middle_of_last_chunk(path: Path) -> int:
 
 @pytest.fixture(scope="session")
 def session_log(tmp_path_factory) -> Path:
-    """Two pick_place episodes of 160 steps: geometry and policy steps near the moving plate."""
+    """Two pick_place episodes of 160 steps: geometry and policy steps near the moving plate (the paper's
+    switch, without the task zone, under which the first would end sooner)."""
     path = tmp_path_factory.mktemp("replay") / "pp.mcap"
-    run_session(SessionConfig(task="pick_place", episodes=2, record=str(path), ground_truth=True, max_steps=160),
-                progress=lambda _: None)
+    run_session(SessionConfig(task="pick_place", episodes=2, record=str(path), ground_truth=True, max_steps=160,
+                              task_zone=0.0), progress=lambda _: None)
     return path
 
 
