@@ -57,7 +57,7 @@ class SessionConfig:
     planner_mode: str = "adaptive"
     d_t: float = 0.29
     d_s: float = 0.037
-    task_zone: float = TASK_ZONE         # D_F instead of D_T this near the manipulation (0: the paper's switch)
+    task_zone: float = TASK_ZONE         # planning.adaptive's task zone radius, m (0: the paper's switch)
     policy: str | None = None
     clock: str = "lockstep"
     realtime_priority: int = 10          # realtime: SCHED_FIFO priority of perception, twin, planner (0: none)

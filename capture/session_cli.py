@@ -54,8 +54,8 @@ def add_session_parsers(sub) -> None:
     p.add_argument("--d-t", type=float, default=0.29, help="switch distance D_T, m")
     p.add_argument("--d-s", type=float, default=0.037, help="step size D_S")
     p.add_argument("--task-zone", type=float, default=TASK_ZONE, metavar="M",
-                   help=f"within M of the stage's grasp or goal, D_F replaces D_T as the switch distance (default "
-                        f"{TASK_ZONE}; 0: the paper's switch on D_T alone)")
+                   help=f"within M of the stage's grasp or goal, the switch distance is D_F (more for an obstacle "
+                        f"closing in) instead of D_T (default {TASK_ZONE}; 0: the paper's switch on D_T alone)")
     p.add_argument("--policy", help="policy file (default: the shipped policy of the task)")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep: the plant waits for each command (default); realtime: 20 Hz, late commands hold")

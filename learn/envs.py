@@ -2,10 +2,10 @@
 
 ``mode="adaptive"`` is the paper's method: while D_ro > D_T the geometry planner moves the arm and the
 policy is not asked (within ``task_zone`` of the stage's manipulation point the switch distance is D_F,
-see ``planning.adaptive``); the agent acts only once D_ro is at or below it, and an agent step carries every cell step
-(and every reward) until it is asked again — a semi-MDP over the cell. ``mode="pure"``: the policy
-acts on every cell step. Either way ``info["cell_steps"]`` counts the cell's steps honestly: a geometry
-step is a step of the cell. Success or collision terminates; 1,500 cell steps truncate (overtime).
+more for an obstacle closing in: ``planning.adaptive``); the agent acts only once D_ro is at or below
+it, and an agent step carries every cell step (and every reward) until it is asked again — a semi-MDP
+over the cell. ``mode="pure"``: the policy acts on every cell step. Either way ``info["cell_steps"]``
+counts the cell's steps honestly: a geometry step is a step of the cell. Success or collision terminates; 1,500 cell steps truncate (overtime).
 """
 
 from __future__ import annotations

@@ -40,7 +40,8 @@ class _WholeVecEnv(VecEnv):
 
 class FastVecEnv(_WholeVecEnv):
     """``num_envs`` kinematic cells; each agent step runs the policy's cell step and then the geometry
-    planner's steps until D_ro is at or below the switch distance again (adaptive mode), counting every cell step."""
+    planner's steps until D_ro is at or below the switch distance again (adaptive mode), counting every
+    cell step."""
 
     def __init__(self, config: EnvConfig, num_envs: int = 16, seed: int = 0) -> None:
         self.config = config

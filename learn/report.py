@@ -37,9 +37,9 @@ def main() -> None:
     lines = ["# Learning results", "",
              "Adaptive PPO (geometry while D_ro > D_T, the policy otherwise), D_T = 0.29 m, D_F = 0.18 m, D_S = 0.037,",
              "1D plate obstacle, trained on that switch; evaluated in the SAPIEN twin over fresh seeds with the task",
-             "zone (within 0.15 m of the grasp or the goal the switch distance is D_F; `planning/adaptive.py`) and",
-             "the paper's metrics: success ± SE, mean completion steps of the successful episodes ± SE, collision",
-             "and overtime rates.", "",
+             "zone (within 0.15 m of the grasp or the goal the switch distance is D_F, more for a plate closing in;",
+             "`planning/adaptive.py`) and the paper's metrics: success ± SE, mean completion steps of the",
+             "successful episodes ± SE, collision and overtime rates.", "",
              "| task | success | mean steps | collision | overtime | paper (Table 2) | training |",
              "|---|---|---|---|---|---|---|"]
     curves = {}

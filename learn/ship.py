@@ -40,7 +40,8 @@ def ship(task: str, runs: Path, kinematic_steps: int, twin_steps: int, episodes:
            "--task-zone", "0", "-o", str(runs / f"{task}_kinematic"), "--json"]
     pre_summary = _run(twincell + pre)
     fine = ["train", "--task", task, "--backend", "twin", "--steps", str(twin_steps), "--seed", str(seed),
-            "--task-zone", "0", "--init", str(runs / f"{task}_kinematic" / "policy.policy"), "-o", str(runs / task), "--json"]
+            "--task-zone", "0", "--init", str(runs / f"{task}_kinematic" / "policy.policy"), "-o", str(runs / task),
+            "--json"]
     fine_summary = _run(twincell + fine) if twin_steps > 0 else None
     final = runs / task / "policy.policy" if fine_summary else runs / f"{task}_kinematic" / "policy.policy"
     POLICY_DIR.mkdir(parents=True, exist_ok=True)

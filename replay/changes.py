@@ -19,8 +19,8 @@ def parse_changes(items: list[str]) -> dict:
         name, sep, value = item.partition("=")
         key = PLANNER_FIELDS.get(name.strip().lower())
         if not sep or key is None:
-            raise ConfigError(f"--set {item!r}: expected NAME=VALUE with NAME one of D_T, D_S, task_zone, mode, policy, "
-                              "stochastic")
+            raise ConfigError(f"--set {item!r}: expected NAME=VALUE with NAME one of D_T, D_S, task_zone, mode, "
+                              "policy, stochastic")
         value = value.strip()
         if key in ("d_t", "d_s", "task_zone"):
             try:

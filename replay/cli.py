@@ -54,7 +54,8 @@ def add_replay_parsers(sub) -> None:
     p.add_argument("--cores", default="perception,twin,planner,plant",
                    help="which cores to re-run, comma-separated (default: all; perception needs the images)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="re-run with a changed planner parameter (D_T, D_S, task_zone) or policy: a divergence is expected")
+                   help="re-run with a changed planner parameter (D_T, D_S, task_zone) or policy: a divergence is "
+                        "expected")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_run("replay.verify", "cmd_verify"))
 

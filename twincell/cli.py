@@ -88,7 +88,8 @@ def _env_config(args: argparse.Namespace, task: str):
     from learn.reward import RewardConfig
 
     return EnvConfig(task=task, mode=args.mode, obstacle=args.obstacle, motion=args.motion, d_t=args.d_t,
-                     d_s=args.d_s, task_zone=args.task_zone, reward=RewardConfig(d_f=args.d_f, alpha=args.reward_factor))
+                     d_s=args.d_s, task_zone=args.task_zone,
+                     reward=RewardConfig(d_f=args.d_f, alpha=args.reward_factor))
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -125,14 +126,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def _add_planner_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=("adaptive", "pure"), default="adaptive",
-                   help="adaptive: geometry while D_ro > D_T (D_F in the task zone), the policy otherwise; pure: the "
+                   help="adaptive: geometry while D_ro > D_T (less in the task zone), the policy otherwise; pure: the "
                         "policy always")
     p.add_argument("--d-t", type=float, default=0.29, help="switch distance D_T, metres (default 0.29)")
     p.add_argument("--d-f", type=float, default=0.18, help="safety distance D_F of the reward, metres (default 0.18)")
     p.add_argument("--d-s", type=float, default=0.037, help="step size D_S (default 0.037)")
     p.add_argument("--task-zone", type=float, default=TASK_ZONE,
-                   help=f"within this of the stage's grasp or goal, D_F replaces D_T as the switch distance, metres "
-                        f"(default {TASK_ZONE}; 0: the paper's switch on D_T alone)")
+                   help=f"within this of the stage's grasp or goal, the switch distance is D_F (more for an obstacle "
+                        f"closing in) instead of D_T, metres (default {TASK_ZONE}; 0: the paper's switch on D_T alone)")
     p.add_argument("--reward-factor", type=float, default=1.0, help="reward factor α (default 1)")
 
 

@@ -1,9 +1,9 @@
 """The planner core: the adaptive planner of the paper on the twin's view of the cell, exactly as
-``learn.envs.TwinCellEnv`` runs it in training and evaluation. While D_ro > D_T (D_F within the task
-zone, ``planning.adaptive``) the geometry planner takes a straight Cartesian step toward the stage's
-goal; otherwise the policy acts (Eq. 5 in, Eq. 6
-out, through the same safety envelope). Either goal goes through the closed-form IK with the joint
-speed limit. A safety halt, or a target not yet seen, holds the arm where it is.
+``learn.envs.TwinCellEnv`` runs it in training and evaluation. While D_ro > D_T (less within the task
+zone of ``planning.adaptive``) the geometry planner takes a straight Cartesian step toward the stage's
+goal; otherwise the policy acts (Eq. 5 in, Eq. 6 out, through the same safety envelope). Either goal
+goes through the closed-form IK with the joint speed limit. A safety halt, or a target not yet seen,
+holds the arm where it is.
 
 One decision per robot state: the planner answers step k only after the robot has reported executing
 the command for step k-1 (that report is the robot state).
@@ -34,8 +34,8 @@ _ONE = np.ones(1, bool)  # the one cell of a DroHistory
 class PlannerConfig:
     """``mode``: adaptive (the paper's method), pure (the policy always) or geometry (never the policy).
     ``policy``: a policy file; None takes the shipped policy of the task (not needed in geometry mode).
-    ``task_zone``: the radius about the stage's manipulation point within which D_F replaces D_T as the
-    switch distance (0: the paper's switch on D_T alone)."""
+    ``task_zone``: the radius about the stage's manipulation point within which the switch distance is
+    D_F, more for an obstacle closing in (``planning.adaptive``; 0: the paper's switch on D_T alone)."""
 
     cell: str = "cell0"
     task: str = "pick_place"

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from planning.adaptive import Mode, choose_mode, geometry_mask, switch_distance
+from planning.adaptive import CLOSING_HORIZON, DroHistory, Mode, choose_mode, geometry_mask, switch_distance
 
 
 def test_switch_hands_over_to_rl_at_d_t():
@@ -43,3 +43,26 @@ def test_a_negative_task_zone_or_safety_distance_is_refused():
         choose_mode(0.1, 0.29, task_zone=-0.1)
     with pytest.raises(ValueError, match="D_F"):
         choose_mode(0.1, 0.29, d_f=0.0)
+
+
+def test_an_obstacle_closing_in_widens_the_task_zone_switch_distance_up_to_d_t():
+    zone = dict(stage=1, d_gt=0.05, d_f=0.18, task_zone=0.15)
+    assert switch_distance(0.29, closing=0.05, **zone) == pytest.approx(0.18 + 0.05 * CLOSING_HORIZON)
+    assert switch_distance(0.29, closing=0.5, **zone) == 0.29  # never beyond D_T
+    assert switch_distance(0.29, closing=-0.1, **zone) == 0.18  # a receding obstacle: D_F
+    assert switch_distance(0.29, stage=1, d_gt=0.3, d_f=0.18, task_zone=0.15, closing=0.0) == 0.29  # outside
+    # A plate coming at 10 cm/s reaches the arm at the grasp 0.25 m away: the policy, not the straight line.
+    assert choose_mode(0.25, 0.29, closing=0.10, **zone) is Mode.RL
+    assert choose_mode(0.25, 0.29, closing=0.0, **zone) is Mode.GEOMETRY
+
+
+def test_the_closing_speed_is_fitted_over_the_window_and_starts_at_zero():
+    history = DroHistory(3)
+    every = np.ones(3, bool)
+    history.reset(every, np.array([0.5, 0.5, np.inf]))
+    np.testing.assert_array_equal(history.closing(), 0.0)  # a new episode holds its first D_ro
+    for k in range(1, 7):
+        history.push(every, np.array([0.5 - 0.005 * k, 0.5 + 0.005 * k, np.inf]))  # closing, receding, absent
+    np.testing.assert_allclose(history.closing(), [0.10, 0.0, 0.0], atol=1e-12)
+    history.push(np.array([False, True, False]), np.array([9.0, 0.3, 9.0]))  # only the rows stepped move
+    assert history.values[0, -1] == pytest.approx(0.47) and history.values[1, -1] == 0.3
