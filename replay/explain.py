@@ -171,7 +171,9 @@ def _summary(suffix: str, m: dict) -> str:
     if suffix == "planner/decision":
         extra = (f", action {_fmt(m['action'])}" if m.get("action") else f", halt: {m['halt_reason']}"
                  if m.get("halt_reason") else f", phase {m.get('phase', '')}")
-        return f"{m.get('mode', '')}, D_ro {num('d_ro'):.3f} m, D_T {num('d_t'):.3f} m, reward {num('reward'):.3f}{extra}"
+        switch = "task zone" if m.get("task_zone") else "D_T"
+        return (f"{m.get('mode', '')}, D_ro {num('d_ro'):.3f} m, {switch} {num('d_t'):.3f} m, reward "
+                f"{num('reward'):.3f}{extra}")
     if suffix == "twin/state":
         return (f"D_ro {num('d_ro'):.3f} m, D_gt {num('d_gt'):.3f} m, stage {m.get('stage', 0)}, target "
                 f"{seen('target_seen')}, obstacle {seen('obstacle_seen')}, perception age {num('perception_age'):.2f} s")

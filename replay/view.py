@@ -262,7 +262,8 @@ class _Converter:
             [[[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0], [x0, y0, 0]]], colors=[(150, 150, 150)],
             labels=["target region"]), static=True)
         series = {
-            "plots/distance/d_ro": ("D_ro", (230, 80, 40), 2.0), "plots/distance/d_t": ("D_T", (120, 120, 120), 1.5),
+            "plots/distance/d_ro": ("D_ro", (230, 80, 40), 2.0),
+            "plots/distance/d_t": ("switch distance (D_T, less in the task zone)", (120, 120, 120), 1.5),
             "plots/reward": ("reward", (60, 160, 60), 1.5), "plots/twin/d_gt": ("D_gt (m)", (70, 130, 255), 1.5),
             "plots/twin/d_gp": ("D_gp (m)", (160, 90, 220), 1.5),
             "plots/twin/perception_age": ("perception age (s)", (150, 150, 150), 1.0),
