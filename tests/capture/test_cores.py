@@ -309,3 +309,14 @@ def test_a_robot_state_rests_on_the_frame_lag_frames_before_the_newest():
     assert [RestingFrame(lag=0).wanted(c) for c in (0, 3)] == [0, 3]
     two = RestingFrame(lag=2)
     assert [two.wanted(c) for c in (4, 5, 6)] == [0, 0, 4]
+
+
+def test_a_log_from_before_the_task_zone_replays_on_the_papers_switch():
+    from capture.nodes.base import SessionSettings
+    from capture.nodes.configs import planner_config
+
+    old = SessionSettings(task="pick_place", seeds=(SEED,),
+                          planner={"mode": "adaptive", "d_t": 0.29, "d_s": 0.037, "policy": None})
+    assert planner_config(old).task_zone == 0.0
+    assert planner_config(SessionSettings(seeds=(SEED,), planner={"task_zone": 0.15})).task_zone == 0.15
+    assert planner_config(old, task_zone=0.1).task_zone == 0.1  # what-if --set task_zone=0.1
