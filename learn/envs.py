@@ -32,7 +32,6 @@ ENV_IDS = {
     "button_press": "twincell/ButtonPress-v0",
     "cube_push": "twincell/CubePush-v0",
 }
-_ONE = np.ones(1, bool)  # the one cell of a DroHistory
 # Training episodes draw their cell seeds below this bound; evaluation seeds start at it, so the two never overlap.
 TRAIN_SEED_LIMIT = 2**30
 
@@ -112,7 +111,7 @@ class TwinCellEnv(gym.Env):
             self._ik_failures += 1
         state = self.cell.step(q, gripper_open)
         self._state = state
-        self._d_ro.push(_ONE, np.array([state.d_ro]))
+        self._d_ro.push(state.d_ro)
         self._cell_steps += 1
         events = StepEvents(collided=state.collided and not before.collided,
                             arrived=state.stage >= 2 and before.stage == 1,
@@ -148,7 +147,7 @@ class TwinCellEnv(gym.Env):
             self.episode_seed = int(options.get("cell_seed", self.np_random.integers(TRAIN_SEED_LIMIT)))
             self._state = self.cell.reset(self.episode_seed)
             self._d_ro = DroHistory()
-            self._d_ro.reset(_ONE, np.array([self._state.d_ro]))
+            self._d_ro.push(self._state.d_ro)
             self._geometry = GeometryController(self.config.task, self.config.d_s)
             self._joints = JointMotion()
             self._cell_steps = self._geometry_steps = self._ik_failures = 0

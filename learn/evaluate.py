@@ -97,7 +97,7 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
     std = np.asarray(policy.meta.get("action_std", np.zeros(7))) if stochastic else np.zeros(7)
     s = cell.observe()
     d_ro = DroHistory(episodes)
-    d_ro.reset(~done, s.d_ro)
+    d_ro.push(s.d_ro)
     while not done.all():
         obs = observation_batch(s.tcp_pose, s.grasp_pose, s.obstacle_pose, s.goal_position, s.d_ro, s.d_gt, s.d_gp)
         with torch.no_grad():
@@ -112,7 +112,7 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
                                                               s.stage[i])
         cell.step(~done, goal, grip)
         s = cell.observe(~done)
-        d_ro.push(~done, s.d_ro)
+        d_ro.push(s.d_ro, ~done)
         finished = ~done & (s.success | s.collided | (s.step >= config.max_steps))
         for i in np.flatnonzero(finished):
             outcomes[i] = EpisodeOutcome(task=config.task, seed=int(seeds[i]), steps=int(s.step[i]),

@@ -64,7 +64,7 @@ class FastVecEnv(_WholeVecEnv):
                  reward: np.ndarray) -> BatchState:
         self.cell.step(rows, goal, gripper_open)
         after = self.cell.observe(rows)
-        self.d_ro.push(rows, after.d_ro)
+        self.d_ro.push(after.d_ro, rows)
         events = StepEvents(collided=after.collided & ~before.collided,
                             arrived=(after.stage >= 2) & (before.stage == 1),
                             manipulated=(after.stage == 3) & (before.stage < 3), finished=after.success)
@@ -106,7 +106,8 @@ class FastVecEnv(_WholeVecEnv):
             self.returns[rows] = 0.0
             self.cell_steps[rows] = 0
             state = self.cell.observe(rows)
-            self.d_ro.reset(rows, state.d_ro)
+            self.d_ro.reset(rows)
+            self.d_ro.push(state.d_ro, rows)
             state = self._geometry(rows, state, np.zeros(self.num_envs))
             rows = rows & self._finished(state)
             self.skipped_episodes += int(rows.sum())

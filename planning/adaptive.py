@@ -70,26 +70,32 @@ def choose_mode(d_ro: float, d_t: float, stage: int = 0, d_gt: float = np.inf, d
 
 class DroHistory:
     """The last CLOSING_WINDOW control steps' D_ro of ``n`` cells, and the speed at which it is falling
-    (a least-squares slope, so that the noise D_n on single readings averages out). An episode starts
-    with its first D_ro held (speed 0); an absent obstacle (D_ro infinite) counts as 10 m away."""
+    (a least-squares slope, so that the noise D_n on single readings averages out). An episode's first
+    D_ro fills its window (speed 0); an absent obstacle (D_ro infinite) counts as 10 m away."""
 
     def __init__(self, n: int = 1) -> None:
         self.values = np.zeros((n, CLOSING_WINDOW))
+        self._fresh = np.ones(n, bool)  # cells whose next D_ro starts an episode
         t = np.arange(CLOSING_WINDOW) * CONTROL_DT
         self._weights = (t - t.mean()) / np.sum((t - t.mean()) ** 2)
 
-    @staticmethod
-    def _finite(d_ro) -> np.ndarray:
-        d = np.asarray(d_ro, float)
-        return np.where(np.isfinite(d), np.minimum(d, 10.0), 10.0)
+    def _rows(self, rows) -> np.ndarray:
+        return np.ones(len(self.values), bool) if rows is None else np.asarray(rows, bool)
 
-    def reset(self, rows: np.ndarray, d_ro: np.ndarray) -> None:
-        """New episodes in ``rows`` (a boolean mask over the cells) at their first D_ro (one per cell)."""
-        self.values[rows] = self._finite(d_ro)[rows][:, None]
+    def reset(self, rows=None) -> None:
+        """New episodes in ``rows`` (a boolean mask over the cells; None: all): their next D_ro fills
+        the window."""
+        self._fresh[self._rows(rows)] = True
 
-    def push(self, rows: np.ndarray, d_ro: np.ndarray) -> None:
-        """The D_ro (one per cell) after a control step of the cells in ``rows``."""
-        self.values[rows] = np.concatenate([self.values[rows][:, 1:], self._finite(d_ro)[rows][:, None]], axis=1)
+    def push(self, d_ro, rows=None) -> None:
+        """The D_ro (one per cell, or one for all) after a control step of the cells in ``rows``."""
+        rows = self._rows(rows)
+        d = np.broadcast_to(np.asarray(d_ro, float), (len(self.values),))
+        d = np.where(np.isfinite(d), np.minimum(d, 10.0), 10.0)
+        start, move = rows & self._fresh, rows & ~self._fresh
+        self.values[start] = d[start][:, None]
+        self.values[move] = np.concatenate([self.values[move][:, 1:], d[move][:, None]], axis=1)
+        self._fresh[rows] = False
 
     def closing(self) -> np.ndarray:
         """Metres per second at which each cell's D_ro is falling (0 where it is not)."""

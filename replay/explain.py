@@ -112,17 +112,17 @@ def explain(path: str, at: float, episode: int | None = None) -> dict:
 def _why(d, twin) -> str:
     if d.mode == PlannerMode.PLANNER_MODE_HALT:
         return f"halted: {d.halt_reason}"
-    switch = f"{switch_name(d)} {d.d_t:.3f} m"
+    switch = f"{switch_name(d.task_zone)} {d.d_t:.3f} m"
     if d.mode == PlannerMode.PLANNER_MODE_RL:
         return f"D_ro {d.d_ro:.3f} m ≤ {switch}: the policy acts"
     seen = "" if twin is None or twin.obstacle_seen or np.isfinite(twin.d_ro) else " (no obstacle seen yet)"
     return f"D_ro {d.d_ro:.3f} m > {switch}{seen}: a straight Cartesian step ({d.phase or 'move'})"
 
 
-def switch_name(d) -> str:
+def switch_name(task_zone: bool) -> str:
     """The switch distance a decision used: D_T, or the task zone's (D_F plus the obstacle's closing
-    speed times the horizon, ``planning.adaptive``)."""
-    return "the task zone's switch distance" if d.task_zone else "D_T"
+    speed times the horizon, ``planning.adaptive``): its ``task_zone`` field."""
+    return "the task zone's switch distance" if task_zone else "D_T"
 
 
 def cmd_explain(args: argparse.Namespace) -> int:
@@ -171,9 +171,8 @@ def _summary(suffix: str, m: dict) -> str:
     if suffix == "planner/decision":
         extra = (f", action {_fmt(m['action'])}" if m.get("action") else f", halt: {m['halt_reason']}"
                  if m.get("halt_reason") else f", phase {m.get('phase', '')}")
-        switch = "task zone" if m.get("task_zone") else "D_T"
-        return (f"{m.get('mode', '')}, D_ro {num('d_ro'):.3f} m, {switch} {num('d_t'):.3f} m, reward "
-                f"{num('reward'):.3f}{extra}")
+        return (f"{m.get('mode', '')}, D_ro {num('d_ro'):.3f} m, {switch_name(m.get('task_zone'))} "
+                f"{num('d_t'):.3f} m, reward {num('reward'):.3f}{extra}")
     if suffix == "twin/state":
         return (f"D_ro {num('d_ro'):.3f} m, D_gt {num('d_gt'):.3f} m, stage {m.get('stage', 0)}, target "
                 f"{seen('target_seen')}, obstacle {seen('obstacle_seen')}, perception age {num('perception_age'):.2f} s")

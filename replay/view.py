@@ -481,7 +481,7 @@ class _Converter:
             if mode == "halt":
                 self.text("planner", f"step {msg.step}: halt: {msg.halt_reason or 'no reason given'}", "WARN")
             else:
-                switch = switch_name(msg)
+                switch = switch_name(msg.task_zone)
                 why = (f"D_ro {msg.d_ro:.3f} m > {switch} {msg.d_t:.3f} m" if mode == "geometry"
                        else f"D_ro {msg.d_ro:.3f} m <= {switch} {msg.d_t:.3f} m" if mode == "rl" else "")
                 self.text("planner", f"step {msg.step}: {before or 'start'} -> {mode} ({why})".replace(" ()", ""),

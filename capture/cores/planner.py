@@ -27,7 +27,6 @@ from twincell.errors import ConfigError, UnknownNameError
 __all__ = ["PlannerConfig", "PlannerCore", "PLANNER_MODES"]
 
 PLANNER_MODES = ("adaptive", "pure", "geometry")
-_ONE = np.ones(1, bool)  # the one cell of a DroHistory
 
 
 @dataclass(frozen=True)
@@ -108,7 +107,7 @@ class PlannerCore:
         # The policy's action noise: a generator seeded by the episode, as in evaluation.
         self.rng = np.random.default_rng(int(event.seed)) if self.config.stochastic else None
         self._previous: TwinState | None = None
-        self.d_ro: DroHistory | None = None  # this episode's D_ro, for the closing speed
+        self.d_ro = DroHistory()  # this episode's D_ro, for the closing speed
 
     def decide(self, twin: tuple[TwinState, int], robot: tuple[RobotState, int]) -> list[Output]:
         """The decision and the command for the robot state the twin state was computed for. A halt
@@ -122,11 +121,7 @@ class PlannerCore:
         q_now = np.asarray(r.joint_positions, float)
         reward = self._reward(t)
         c = self.config
-        if self.d_ro is None:
-            self.d_ro = DroHistory()
-            self.d_ro.reset(_ONE, np.array([view.d_ro]))
-        else:
-            self.d_ro.push(_ONE, np.array([view.d_ro]))
+        self.d_ro.push(view.d_ro)
         d_switch = switch_distance(c.d_t, view.stage, view.d_gt, view.d_gp, c.reward.d_f, c.task_zone,
                                    float(self.d_ro.closing()[0]))
         decision = PlannerDecision(step=r.step, stage=view.stage, d_ro=view.d_ro, d_t=d_switch, reward=reward,

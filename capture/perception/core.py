@@ -30,7 +30,7 @@ import numpy as np
 from capture.perception.camera import CameraFrame
 from capture.perception.fit import (Views, fit_model, fit_plate, label_score, model_sdf, plate_view, point_cloud, refine,
                                     refine_projective, view_scores)
-from capture.perception.models import MODELS, ObjectModel
+from capture.perception.models import MODELS, OBSTACLE_LABELS, ObjectModel
 from twincell.errors import ConfigError
 
 __all__ = ["PerceptionConfig", "Detection", "UnknownObject", "PerceptionResult", "perceive", "perceive_stages",
@@ -365,7 +365,7 @@ def perceive(frame: CameraFrame, config: PerceptionConfig = PerceptionConfig(),
     search, which it falls back to when the tracked fit does not score ``min_score``); the result is a
     function of (frame, config, boxes, prior). Never raises on bad input: an unusable frame gives no
     detection and ``reason`` says why."""
-    targets = {k: v for k, v in (prior or {}).items() if k not in MODELS or MODELS[k].kind != "obstacle"}
+    targets = {k: v for k, v in (prior or {}).items() if k not in OBSTACLE_LABELS}
     *_, result = perceive_stages(frame, config, exclude_boxes, targets)  # a tracked obstacle would go unused
     return result
 

@@ -58,11 +58,14 @@ def test_an_obstacle_closing_in_widens_the_task_zone_switch_distance_up_to_d_t()
 
 def test_the_closing_speed_is_fitted_over_the_window_and_starts_at_zero():
     history = DroHistory(3)
-    every = np.ones(3, bool)
-    history.reset(every, np.array([0.5, 0.5, np.inf]))
+    history.push(np.array([0.5, 0.5, np.inf]))
     np.testing.assert_array_equal(history.closing(), 0.0)  # a new episode holds its first D_ro
     for k in range(1, 7):
-        history.push(every, np.array([0.5 - 0.005 * k, 0.5 + 0.005 * k, np.inf]))  # closing, receding, absent
+        history.push(np.array([0.5 - 0.005 * k, 0.5 + 0.005 * k, np.inf]))  # closing, receding, absent
     np.testing.assert_allclose(history.closing(), [0.10, 0.0, 0.0], atol=1e-12)
-    history.push(np.array([False, True, False]), np.array([9.0, 0.3, 9.0]))  # only the rows stepped move
+    history.push(np.array([9.0, 0.3, 9.0]), np.array([False, True, False]))  # only the rows stepped move
     assert history.values[0, -1] == pytest.approx(0.47) and history.values[1, -1] == 0.3
+    history.reset(np.array([True, False, False]))  # a new episode in the first cell: its window refills
+    history.push(0.2, np.array([True, False, False]))
+    np.testing.assert_array_equal(history.values[0], 0.2)
+    assert history.closing()[0] == 0.0 and history.values[1, -1] == 0.3
