@@ -2,10 +2,22 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import sapien
 
-__all__ = ["Materials", "add_box", "add_cylinder", "pose_matrix", "matrix_pose"]
+__all__ = ["BOX_MESH", "Materials", "add_box", "add_cylinder", "hull_boxes", "pose_matrix", "matrix_pose"]
+
+
+# Where a box must never meet another box primitive (the robot's links, the obstacle, foreign objects),
+# it collides as the convex hull of its 8 corners. PhysX's contact generation for a box against a box
+# (pcmContactBoxBox) clips edges with the CPU's approximate reciprocal (rcpps), whose last bits differ
+# between Intel, AMD and an emulator: a grasp then re-simulates to other bits on another machine.
+# Against a convex hull it goes through GJK, exact SSE2 (docs/determinism.md). The task's parts and
+# fixtures keep the box primitive: on the table (a plane) and under a convex finger they push and
+# slide as before, where a hull cube yawed under the push (cube_push lost 2% of its episodes).
+BOX_MESH = str(Path(__file__).with_name("meshes") / "box.obj")
 
 
 class Materials:
@@ -22,12 +34,23 @@ def _visual_material(color) -> sapien.render.RenderMaterial:
 
 
 def add_box(builder, half, color, visual: bool, material=None, pose: sapien.Pose | None = None,
-            collision: bool = True) -> None:
+            collision: bool = True, hull: bool = False) -> None:
+    """A box; ``hull``: it collides as a convex hull, for a body that may touch another box (``BOX_MESH``)."""
     pose = pose or sapien.Pose()
-    if collision:
+    if collision and hull:
+        builder.add_convex_collision_from_file(BOX_MESH, pose, scale=list(half), material=material)
+    elif collision:
         builder.add_box_collision(pose, half_size=list(half), material=material)
     if visual:
         builder.add_box_visual(pose, half_size=list(half), material=_visual_material(color))
+
+
+def hull_boxes(collision_records) -> None:
+    """A builder's box shapes collide as convex hulls instead (see ``BOX_MESH``); a box record's scale is
+    its half size, as the hull's."""
+    for record in collision_records:
+        if record.type == "box":
+            record.type, record.filename = "convex_mesh", BOX_MESH
 
 
 def add_cylinder(builder, radius, half_length, color, visual: bool, material=None,

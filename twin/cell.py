@@ -20,7 +20,7 @@ import sapien
 from planning import zu3
 from planning.spline import interpolate_step
 from twin import distance
-from twin.build import Materials, add_box, matrix_pose, pose_matrix
+from twin.build import Materials, add_box, hull_boxes, matrix_pose, pose_matrix
 from twin.obstacle import MOTIONS, OBSTACLE_SHAPES, ObstacleMotion, obstacle_half_extents, sample_motion
 from twin.robot import FINGER_JOINTS, part_boxes, robot_urdf
 from twin.tasks import TASKS, Stage, TaskFixture, make_task, next_stage
@@ -224,6 +224,7 @@ class Cell:
         for link_builder in builder.link_builders:
             # Robot links never collide with each other (group bit 0 in the ignore mask).
             link_builder.collision_groups = [1, 1, 1 << 0, 0]
+            hull_boxes(link_builder.collision_records)  # never box against box (twin.build.BOX_MESH)
         robot = builder.build()
         robot.set_name("jaka_zu3")
         for link in robot.links:
@@ -237,7 +238,7 @@ class Cell:
 
     def _build_obstacle(self, shape: str, render: bool) -> sapien.Entity:
         b = self.scene.create_actor_builder()
-        add_box(b, obstacle_half_extents(shape), (0.95, 0.95, 0.95), render, self.materials.smooth)
+        add_box(b, obstacle_half_extents(shape), (0.95, 0.95, 0.95), render, self.materials.smooth, hull=True)
         return b.build_kinematic(name="obstacle")
 
     def _build_camera(self):

@@ -25,6 +25,8 @@ def add_foreign_object(cell, kind: str, xy, name: str = "foreign", collision: bo
     (the arm can hit it)."""
     import sapien  # noqa: PLC0415
 
+    from twin.build import BOX_MESH  # noqa: PLC0415
+
     if kind not in FOREIGN_KINDS:
         raise ConfigError(f"foreign object kind must be one of {', '.join(FOREIGN_KINDS)}, got {kind!r}")
     shape, size, color = FOREIGN_KINDS[kind]
@@ -40,8 +42,8 @@ def add_foreign_object(cell, kind: str, xy, name: str = "foreign", collision: bo
     else:
         if render:
             b.add_box_visual(half_size=list(size), material=material)
-        if collision:
-            b.add_box_collision(half_size=list(size))
+        if collision:  # a convex hull: it may touch the robot's or a part's box (twin.build.BOX_MESH)
+            b.add_convex_collision_from_file(BOX_MESH, scale=list(size))
         z = size[2]
     entity = b.build_kinematic(name=name)
     entity.set_pose(sapien.Pose([float(xy[0]), float(xy[1]), z]))
