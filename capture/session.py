@@ -96,7 +96,10 @@ def _sha256(path: Path) -> str:
 
 
 def session_metadata(config: SessionConfig, settings: SessionSettings) -> dict[str, dict[str, str]]:
-    """The log's metadata records: session config, seeds, package versions, source revision, policy."""
+    """The log's metadata records: session config, seeds, package versions, source revision, policy, and
+    the machine (CPU and numerics profile) whose nodes computed it."""
+    from twincell.numerics import machine
+
     versions = {}
     for name in _PACKAGES:
         try:
@@ -118,6 +121,7 @@ def session_metadata(config: SessionConfig, settings: SessionSettings) -> dict[s
         "versions": versions,
         "source": {"revision": _git_revision()},
         "policy": policy,
+        "machine": machine(),
     }
 
 

@@ -19,7 +19,10 @@ import torch
 from torch import nn
 
 from learn.control import ACT_DIM, OBS_DIM
+from twincell import numerics
 from twincell.errors import TwincellError
+
+numerics.pin_torch(torch)  # one thread: the same sums on every machine (twincell.numerics)
 
 __all__ = ["POLICY_FORMAT", "PolicyError", "Actor", "save_actor", "write_policy", "load_policy", "warm_start",
            "file_sha256"]

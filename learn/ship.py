@@ -60,7 +60,22 @@ def ship(task: str, runs: Path, kinematic_steps: int, twin_steps: int, episodes:
                                 "twin": fine_summary["cell_steps"] if fine_summary else 0},
         "wall_clock_s": round(sum(s["wall_clock_s"] for s in stages), 1),
         "env": pre_summary["env"], "evaluation": evaluation,
+        "reproducible": reproducibility(twin_steps > 0),
     }
+
+
+def reproducibility(twin_stage: bool) -> dict:
+    """What a manifest entry says of re-running its commands on another machine (docs/determinism.md)."""
+    from twincell import numerics
+
+    out = {"numerics_profile": numerics.status()["profile"],
+           "kinematic": "byte for byte on any x86-64 CPU with AVX under the profile (tried: natively on AMD EPYC "
+                        "and under qemu-user Sandy Bridge and Haswell, --steps 4096)"}
+    if twin_stage:
+        out["twin"] = ("expected byte for byte under the profile (its physics re-simulates to the same bits on "
+                       "every CPU tried), not tried under emulation: its environments run in worker processes, "
+                       "which qemu-user runs natively")
+    return out
 
 
 def main() -> None:
@@ -83,6 +98,7 @@ def main() -> None:
                                str(POLICY_DIR / entry["file"]), "--episodes", str(args.episodes), "--json"])
             evaluation.pop("_wall")
             entry["evaluation"] = evaluation
+            entry["reproducible"] = reproducibility(entry["cell_steps_by_stage"].get("twin", 0) > 0)
         else:
             entry = ship(task, Path(args.runs), args.kinematic_steps, args.twin_steps, args.episodes, args.seed)
         manifest.setdefault("policies", {})[task] = entry
@@ -93,4 +109,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    from twincell import numerics
+
+    numerics.ensure()  # trained and evaluated under the numerics profile: the same bytes on any x86-64 machine
     main()

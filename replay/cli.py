@@ -56,6 +56,13 @@ def add_replay_parsers(sub) -> None:
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="re-run with a changed planner parameter (D_T, D_S, task_zone) or policy: a divergence is "
                         "expected")
+    p.add_argument("--workers", type=int, default=None,
+                   help="processes to re-run the cores in, one core each (default: the CPUs; 1: all in this process, "
+                        "as under an emulator)")
+    p.add_argument("--tolerance", action="store_true",
+                   help="for a machine that cannot give the same bits (another architecture): a message whose every "
+                        "differing field is within replay/tolerance.py's table is equivalent. Exit 0 identical, "
+                        "3 equivalent, 1 diverged")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_run("replay.verify", "cmd_verify"))
 
@@ -125,6 +132,11 @@ def cmd_info(args: argparse.Namespace) -> int:
         print(f"session: task {session.get('task')}, obstacle {session.get('obstacle')} {session.get('motion')}, "
               f"twin fed by {session.get('source')}, clock {session.get('clock')}; "
               f"source {info['metadata'].get('source', {}).get('revision', '?')}")
+    machine = info["metadata"].get("machine")
+    print(f"machine: {machine.get('cpu_model', '?')} ({machine.get('machine', '?')}), numerics profile "
+          f"{machine.get('numerics_profile', 'none')}" + (f" (differs: {machine['numerics_differs']})"
+                                                          if machine.get("numerics_differs") else "")
+          if machine else "machine: not recorded (a log from before the numerics profile)")
     print(f"\n{'topic':<44}{'schema':<34}{'messages':>9}{'MB':>9}")
     for topic, c in info["channels"].items():
         print(f"{topic:<44}{(c['schema'] or c['encoding']):<34}{c['messages']:>9}{c['bytes'] / 1e6:>9.1f}")

@@ -324,9 +324,14 @@ def bless(directory: str | Path, only: list[str] | None = None, progress=print) 
             del old[name]
             continue
         entry.update(sha256=_sha256(path), bytes=path.stat().st_size)
+    from twincell import numerics
+
     manifest = {"format": MANIFEST_FORMAT,
                 "about": "golden episodes: `twincell datasets list` shows them, `twincell datasets bless` "
                          "regenerates them from replay/datasets.py GOLDEN",
+                # They re-run to the same bits on any x86-64 machine under this profile (docs/determinism.md).
+                "numerics_profile": numerics.status()["profile"],
+                "blessed_on": numerics.machine()["cpu_model"],
                 "episodes": {k: old[k] for k in sorted(old)}}
     (directory / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     return {"manifest": manifest, "blessed": blessed, "problems": problems}

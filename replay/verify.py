@@ -25,11 +25,13 @@ from typing import Any
 
 from capture.cores.convert import Output
 from capture.messages import EpisodeOutcome, Message
+from replay import tolerance
 from replay.changes import parse_changes
 from replay.logged import Logged, LoggedSession, MalformedMessage
+from twincell import numerics
 from twincell.errors import ConfigError
 
-__all__ = ["CORES", "FieldDiff", "Divergence", "VerifyReport", "verify", "field_diffs", "cmd_verify"]
+__all__ = ["CORES", "EXIT_CODES", "FieldDiff", "Divergence", "VerifyReport", "verify", "field_diffs", "cmd_verify"]
 
 CORES = ("perception", "twin", "planner", "plant")
 _NOT_RESIMULATED = {"camera/color", "camera/depth", "camera/calibration"}  # the plant's re-run renders nothing
@@ -90,9 +92,12 @@ class CoreResult:
     divergent: int = 0
     first: Divergence | None = None
     skipped: str | None = None
+    equivalent: int = 0  # with tolerances: messages whose bytes differ but every field is within its tolerance
+    max_delta: dict[str, float] = field(default_factory=dict)  # field path (no indices) -> largest Δ seen
 
     def to_dict(self) -> dict:
         return {"checked": self.checked, "divergent": self.divergent, "skipped": self.skipped,
+                "equivalent": self.equivalent, "max_delta": dict(sorted(self.max_delta.items())),
                 "first_divergence": self.first.to_dict() if self.first else None}
 
 
@@ -116,11 +121,35 @@ class VerifyReport:
 
     @property
     def identical(self) -> bool:
-        return self.first_divergence is None and self.messages_checked > 0 and not self.damaged
+        return (self.first_divergence is None and self.messages_checked > 0 and not self.damaged
+                and not any(c.equivalent for c in self.cores.values()))
+
+    @property
+    def verdict(self) -> str:
+        """identical (byte for byte), equivalent (every difference within ``replay.tolerance``; only when
+        verify was asked for tolerances), diverged, or damaged / empty."""
+        if self.identical:
+            return "identical"
+        if self.first_divergence is not None:
+            return "diverged"
+        if self.damaged:
+            return "damaged"
+        if any(c.equivalent for c in self.cores.values()):
+            return "equivalent"
+        return "empty"
+
+    @property
+    def max_delta(self) -> dict[str, float]:
+        out: dict[str, float] = {}
+        for c in self.cores.values():
+            for k, v in c.max_delta.items():
+                out[k] = max(v, out.get(k, 0.0))
+        return dict(sorted(out.items()))
 
     def to_dict(self) -> dict:
         first = self.first_divergence
-        return {"identical": self.identical, "messages_checked": self.messages_checked,
+        return {"identical": self.identical, "verdict": self.verdict, "max_delta": self.max_delta,
+                "messages_checked": self.messages_checked,
                 "first_divergence": first.to_dict() if first else None, "seconds": round(self.seconds, 3),
                 "log_seconds": round(self.log_seconds, 3),
                 "speed": round(self.log_seconds / self.seconds, 1) if self.seconds > 0 else None,
@@ -129,9 +158,10 @@ class VerifyReport:
 
 
 # -- comparing ---------------------------------------------------------------------------------
-def field_diffs(logged: Message, replayed: Message, prefix: str = "", limit: int = 8) -> list[FieldDiff]:
+def field_diffs(logged: Message, replayed: Message, prefix: str = "", limit: int = 8,
+                every: bool = False) -> list[FieldDiff]:
     """The fields in which two messages of one type differ, depth first, at most ``limit``: a repeated
-    field reports its first differing element and its length."""
+    field reports its first differing element and its length (``every``: each differing element)."""
     out: list[FieldDiff] = []
     for fd in replayed.DESCRIPTOR.fields:
         if len(out) >= limit:
@@ -150,12 +180,13 @@ def field_diffs(logged: Message, replayed: Message, prefix: str = "", limit: int
             for i, (x, y) in enumerate(zip(a, b)):
                 if x != y:
                     if fd.message_type is not None:
-                        out.extend(field_diffs(x, y, f"{name}[{i}].", limit - len(out)))
+                        out.extend(field_diffs(x, y, f"{name}[{i}].", limit - len(out), every))
                     else:
                         out.append(_scalar(f"{name}[{i}]", x, y))
-                    break
+                    if not every or len(out) >= limit:
+                        break
         elif fd.message_type is not None:
-            out.extend(field_diffs(a, b, name + ".", limit - len(out)))
+            out.extend(field_diffs(a, b, name + ".", limit - len(out), every))
         else:
             out.append(_scalar(name, a, b))
     return out[:limit]
@@ -170,8 +201,9 @@ def _scalar(name: str, a, b) -> FieldDiff:
 class _Checker:
     """Compares one core's outputs with the log and keeps its count and first divergence."""
 
-    def __init__(self, name: str, log: LoggedSession, skip: frozenset[str] = frozenset()) -> None:
-        self.name, self.log, self.skip = name, log, skip
+    def __init__(self, name: str, log: LoggedSession, skip: frozenset[str] = frozenset(),
+                 tolerant: bool = False) -> None:
+        self.name, self.log, self.skip, self.tolerant = name, log, skip, tolerant
         self.result = CoreResult()
         self.produced: dict[str, set[int]] = {}
 
@@ -187,9 +219,21 @@ class _Checker:
                 continue
             if logged is None:
                 self._diverged(out.suffix, out.sequence, out.message, trigger, "missing", ())
+            elif self.tolerant and self._equivalent(logged.message, out.message):
+                self.result.equivalent += 1
             else:
                 self._diverged(out.suffix, out.sequence, out.message, logged, "differs",
                                tuple(field_diffs(logged.message, out.message)))
+
+    def _equivalent(self, logged: Message, replayed: Message) -> bool:
+        """Every field that differs is a number within its tolerance; the largest Δ per field is kept."""
+        diffs = field_diffs(logged, replayed, limit=100_000, every=True)
+        if not tolerance.within(diffs):
+            return False
+        for d in diffs:
+            key = tolerance.normalise(d.field)
+            self.result.max_delta[key] = max(d.delta, self.result.max_delta.get(key, 0.0))
+        return True
 
     def guard(self, step: Callable[[Logged], Any], logged: Logged) -> Any:
         """``step(logged)``, with a logged payload that does not parse counted as a divergence there."""
@@ -354,8 +398,8 @@ def _rerun_plant(log: LoggedSession, checker: _Checker, tick: Callable[[], None]
 
 
 # -- the verb ---------------------------------------------------------------------------------------
-def _rerun(name: str, log: LoggedSession, changes: dict, tick: Callable[[], None]) -> CoreResult:
-    checker = _Checker(name, log, _NOT_RESIMULATED if name == "plant" else frozenset())
+def _rerun(name: str, log: LoggedSession, changes: dict, tick: Callable[[], None], tolerant: bool = False) -> CoreResult:
+    checker = _Checker(name, log, _NOT_RESIMULATED if name == "plant" else frozenset(), tolerant)
     if name == "perception":
         _rerun_perception(log, checker, tick)
     elif name == "twin":
@@ -382,13 +426,14 @@ def _worker(name: str) -> CoreResult:
                 counter.value += pending
             pending = 0
 
-    result = _rerun(name, log, changes, tick)
+    result = _rerun(name, log, changes, tick, _FORKED["tolerant"])
     with counter.get_lock():
         counter.value += pending
     return result
 
 
-def _rerun_parallel(names: list[str], log: LoggedSession, changes: dict, workers: int, bar) -> dict[str, CoreResult]:
+def _rerun_parallel(names: list[str], log: LoggedSession, changes: dict, workers: int, bar,
+                    tolerant: bool) -> dict[str, CoreResult]:
     """Each core in a process of its own: they depend only on the log, never on each other. Forked, so
     that the loaded log is shared, not sent."""
     import multiprocessing as mp
@@ -396,7 +441,7 @@ def _rerun_parallel(names: list[str], log: LoggedSession, changes: dict, workers
 
     ctx = mp.get_context("fork")
     counter = ctx.Value("l", 0)
-    _FORKED.update(log=log, changes=changes, counter=counter)
+    _FORKED.update(log=log, changes=changes, counter=counter, tolerant=tolerant)
     try:
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
             futures = {pool.submit(_worker, name): name for name in names}
@@ -413,10 +458,12 @@ def _rerun_parallel(names: list[str], log: LoggedSession, changes: dict, workers
 
 
 def verify(path: str, cores: tuple[str, ...] = CORES, changes: dict | None = None, progress: bool = False,
-           log: LoggedSession | None = None, workers: int | None = None) -> VerifyReport:
+           log: LoggedSession | None = None, workers: int | None = None, tolerant: bool = False) -> VerifyReport:
     """Re-run ``cores`` on the log at ``path`` (``changes``: planner fields to alter, for a test that
     must see a divergence), each in a process of its own up to ``workers`` (default: the CPUs; 1: all
-    in this process). Perception is skipped, with a reason, when the log holds no images."""
+    in this process). Perception is skipped, with a reason, when the log holds no images. ``tolerant``:
+    a message whose bytes differ but whose every field is within ``replay.tolerance`` counts as
+    equivalent, not divergent (for a machine that cannot give the same bits)."""
     unknown = [c for c in cores if c not in CORES]
     if unknown:
         raise ConfigError(f"unknown cores {unknown}; verify re-runs {', '.join(CORES)}")
@@ -437,13 +484,13 @@ def verify(path: str, cores: tuple[str, ...] = CORES, changes: dict | None = Non
     workers = min(len(run), os.cpu_count() or 1) if workers is None else max(1, min(workers, len(run)))
     if workers <= 1:
         for name in run:
-            results[name] = _rerun(name, log, changes or {}, bar.update)
+            results[name] = _rerun(name, log, changes or {}, bar.update, tolerant)
     else:
-        results.update(_rerun_parallel(run, log, changes or {}, workers, bar))
+        results.update(_rerun_parallel(run, log, changes or {}, workers, bar, tolerant))
     bar.close()
     results = {name: results[name] for name in cores}
-    return VerifyReport(str(path), results, time.perf_counter() - began, log.cell_seconds, log.warnings(),
-                        bool(log.damage))
+    return VerifyReport(str(path), results, time.perf_counter() - began, log.cell_seconds,
+                        log.warnings() + numerics.compare(log.metadata.get("machine")), bool(log.damage))
 
 
 class _NoBar:
@@ -464,25 +511,35 @@ def _progress(total: int, show: bool):
 
 def cmd_verify(args: argparse.Namespace) -> int:
     cores = tuple(c.strip() for c in args.cores.split(",") if c.strip())
-    report = verify(args.log, cores, parse_changes(args.set), progress=not args.json)
+    report = verify(args.log, cores, parse_changes(args.set), progress=not args.json, workers=args.workers,
+                    tolerant=args.tolerance)
     for warning in report.warnings:
         print(f"twincell verify: {warning}", file=sys.stderr)
     if args.json:
         print(json.dumps(report.to_dict()))
     else:
         print(_summary(report))
-    return 0 if report.identical else 1
+    return EXIT_CODES.get(report.verdict, 1)
+
+
+#: verify's exit status per verdict (2 stays the CLI's: a bad argument or an unreadable log).
+EXIT_CODES = {"identical": 0, "diverged": 1, "equivalent": 3, "damaged": 1, "empty": 1}
 
 
 def _summary(report: VerifyReport) -> str:
     lines = []
     for name, c in report.cores.items():
-        state = f"skipped: {c.skipped}" if c.skipped else ("identical" if not c.divergent else f"{c.divergent} differ")
+        state = (f"skipped: {c.skipped}" if c.skipped else f"{c.divergent} differ" if c.divergent
+                 else f"{c.equivalent} within tolerance" if c.equivalent else "identical")
         lines.append(f"  {name:<11}{c.checked:>7} messages  {state}")
     speed = f", {report.log_seconds / report.seconds:.1f}× real time" if report.seconds > 0 and report.log_seconds else ""
     first = report.first_divergence
+    equivalent = sum(c.equivalent for c in report.cores.values())
+    largest = ", ".join(f"{k} {v:.2g}" for k, v in sorted(report.max_delta.items(), key=lambda kv: -kv[1])[:4])
     head = (f"identical: {report.messages_checked} messages re-run in {report.seconds:.1f} s{speed}" if report.identical
             else f"DIVERGED at {first}" if first
+            else f"equivalent within tolerance: {equivalent} of {report.messages_checked} messages differ in their "
+                 f"last bits (largest Δ: {largest})" if report.verdict == "equivalent"
             else "damaged: what could be read is identical, the rest was not verified" if report.damaged
             else "nothing to verify: the log holds no core outputs")
     return "\n".join([f"{report.log}: {head}", *lines])

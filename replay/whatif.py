@@ -9,6 +9,7 @@ description); only the planner changes.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 
@@ -35,9 +36,15 @@ def whatif(path: str, changes: dict, progress: bool = False) -> dict:
     for episode in episodes:
         start, end = log.starts[episode], log.ends.get(episode)
         worlds = []
-        run = loop.run(episode, int(start.seed), last=episode == episodes[-1],
-                       on_output=lambda o: worlds.append(o.message.world_json)
-                       if o.suffix == "episode" and o.message.start else None)
+        digest = hashlib.sha256()  # over every message the re-run made: the same bits on every machine
+
+        def seen(o) -> None:
+            digest.update(o.suffix.encode())
+            digest.update(o.message.SerializeToString(deterministic=True))
+            if o.suffix == "episode" and o.message.start:
+                worlds.append(o.message.world_json)
+
+        run = loop.run(episode, int(start.seed), last=episode == episodes[-1], on_output=seen)
         if worlds and json.loads(worlds[0]) != json.loads(start.world_json or "{}"):
             raise RuntimeError(f"episode {episode}: the re-built world differs from the logged one; this twincell "
                                f"lays cells out differently from the one that recorded {path}")
@@ -46,7 +53,8 @@ def whatif(path: str, changes: dict, progress: bool = False) -> dict:
             "logged": {"outcome": OUTCOME_NAMES.get(end.outcome, "unknown") if end else "unfinished",
                        "steps": int(end.steps) if end else None},
             "whatif": {"outcome": OUTCOME_NAMES.get(run.outcome, "unknown"), "steps": run.steps,
-                       "min_d_ro": round(run.min_d_ro, 4), "rl_steps": run.rl_steps, "halted_steps": run.halted_steps},
+                       "min_d_ro": round(run.min_d_ro, 4), "rl_steps": run.rl_steps, "halted_steps": run.halted_steps,
+                       "digest": digest.hexdigest()},
         })
         if bar is not None:
             bar.update()

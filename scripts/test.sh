@@ -4,6 +4,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export VK_ICD_FILENAMES=${VK_ICD_FILENAMES:-/usr/share/vulkan/icd.d/lvp_icd.json}
-# One OpenMP/BLAS thread per process: the suite's tests run on two cores beside rendering.
-export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
-exec .venv/bin/python -m pytest "$@"
+# Under the numerics profile (twincell/numerics.py: the same CPU code paths on every x86-64 machine, one
+# BLAS/OpenMP thread), which glibc and numpy read when a process starts: set before pytest starts.
+exec .venv/bin/python -m twincell.numerics exec -- .venv/bin/python -m pytest "$@"

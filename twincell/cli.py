@@ -222,5 +222,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
-if __name__ == "__main__":
+def entry() -> None:
+    """The console script: start under the numerics profile (re-executing if need be), then run."""
+    from twincell import numerics
+
+    numerics.ensure()
+    try:
+        numerics.check_cpu()
+    except numerics.UnsupportedCPU as exc:
+        print(f"twincell: {exc}", file=sys.stderr)
+        sys.exit(2)
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

@@ -21,6 +21,7 @@ from capture.messages import (CameraCalibration, FrameTransforms, PosesInFrame, 
 from capture.perception.camera import CameraFrame
 from capture.perception.core import PerceptionConfig, PerceptionResult, perceive_stages
 from capture.perception.models import OBSTACLE_LABELS
+from twincell import numerics
 from twincell.errors import ConfigError
 
 __all__ = ["PerceptionNodeConfig", "PerceptionCore", "link_boxes"]
@@ -56,6 +57,7 @@ def link_boxes(poses: dict[str, np.ndarray], margin: float) -> list[tuple[np.nda
 
 class PerceptionCore:
     def __init__(self, config: PerceptionNodeConfig = PerceptionNodeConfig()) -> None:
+        numerics.warn_if_inactive()
         self.config = config
         self.seq = Sequencer()
         self.halted, self.reason = False, ""

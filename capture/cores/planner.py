@@ -22,6 +22,7 @@ from learn.control import GeometryController, JointMotion, observation, rl_goal
 from learn.reward import RewardConfig, StepEvents, reward_terms
 from planning.adaptive import TASK_ZONE, DroHistory, Mode, choose_mode, switch_distance
 from twin.tasks import TASKS
+from twincell import numerics
 from twincell.errors import ConfigError, UnknownNameError
 
 __all__ = ["PlannerConfig", "PlannerCore", "PLANNER_MODES"]
@@ -83,6 +84,7 @@ def _view(t: TwinState) -> _View:
 
 class PlannerCore:
     def __init__(self, config: PlannerConfig = PlannerConfig(), policy=None) -> None:
+        numerics.warn_if_inactive()
         self.config = config
         self.grasp_task = TASKS[config.task].grasp
         if policy is None and config.mode != "geometry":

@@ -21,6 +21,7 @@ from capture.messages import EpisodeEvent, EpisodeOutcome, RobotCommand, RobotSt
 from planning import zu3
 from twin.cell import Cell, CellConfig, CellState, camera_pose
 from twin.foreign import FOREIGN_KINDS, add_foreign_object, place_foreign
+from twincell import numerics
 from twincell.errors import ConfigError
 
 __all__ = ["PlantConfig", "PlantCore", "camera_tick", "validate_command", "foreign_place"]
@@ -103,6 +104,7 @@ def validate_command(command: RobotCommand, step: int) -> str | None:
 
 class PlantCore:
     def __init__(self, config: PlantConfig) -> None:
+        numerics.warn_if_inactive()
         self.config = config
         self.cell = Cell(config.cell_config())
         self.seq = Sequencer()

@@ -22,6 +22,7 @@ from capture.messages import Detections, EpisodeEvent, RobotState, SceneUpdate, 
 from planning.kinematics import tcp_pose
 from twin.cell import Cell, CellConfig
 from twin.obstacle import obstacle_half_extents
+from twincell import numerics
 from twincell.errors import ConfigError
 
 __all__ = ["TwinConfig", "TwinCore", "RestingFrame", "DETECTION_SOURCES"]
@@ -71,6 +72,7 @@ class RestingFrame:
 
 class TwinCore:
     def __init__(self, config: TwinConfig = TwinConfig()) -> None:
+        numerics.warn_if_inactive()
         self.config = config
         self.cell = Cell(CellConfig(task=config.task, obstacle=config.obstacle, motion=config.motion,
                                     distance_noise=config.distance_noise, exact_distance=False))

@@ -25,4 +25,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from twincell import numerics
+
+    numerics.ensure()  # a no-op where the session started it under the profile, as it does
     sys.exit(main())

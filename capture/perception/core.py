@@ -31,7 +31,10 @@ from capture.perception.camera import CameraFrame
 from capture.perception.fit import (Views, fit_model, fit_plate, label_score, model_sdf, plate_view, point_cloud, refine,
                                     refine_projective, view_scores)
 from capture.perception.models import MODELS, OBSTACLE_LABELS, ObjectModel
+from twincell import numerics
 from twincell.errors import ConfigError
+
+numerics.pin_opencv(cv2)  # the same code paths on every CPU (twincell.numerics)
 
 __all__ = ["PerceptionConfig", "Detection", "UnknownObject", "PerceptionResult", "perceive", "perceive_stages",
            "COLOR_CLASSES", "color_classes"]

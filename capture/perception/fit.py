@@ -29,6 +29,9 @@ def open3d():
     one registration); ``OMP_NUM_THREADS`` does not reach TBB. One thread keeps ``perceive`` a pure
     function and is faster on these small clouds. The limit is process-wide: it holds for every Open3D
     call in the process (set once: asking for it costs 0.06 ms, eight times a frame)."""
+    from twincell.numerics import PERCEPTION_FLAGS, check_cpu
+
+    check_cpu(need=PERCEPTION_FLAGS)  # a clear error rather than SIGILL on a CPU without AVX
     try:
         import open3d as o3d  # noqa: PLC0415
     except ImportError as exc:
