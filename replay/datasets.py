@@ -25,6 +25,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from twincell import numerics
 from twincell.errors import ConfigError, TwincellError
 
 __all__ = ["Golden", "GOLDEN", "MANIFEST", "FIELDS", "catalog", "filter_rows", "load_manifest", "bless",
@@ -324,8 +325,6 @@ def bless(directory: str | Path, only: list[str] | None = None, progress=print) 
             del old[name]
             continue
         entry.update(sha256=_sha256(path), bytes=path.stat().st_size)
-    from twincell import numerics
-
     manifest = {"format": MANIFEST_FORMAT,
                 "about": "golden episodes: `twincell datasets list` shows them, `twincell datasets bless` "
                          "regenerates them from replay/datasets.py GOLDEN",

@@ -15,8 +15,8 @@ __all__ = ["BOX_MESH", "Materials", "add_box", "add_cylinder", "hull_boxes", "po
 # (pcmContactBoxBox) clips edges with the CPU's approximate reciprocal (rcpps), whose last bits differ
 # between Intel, AMD and an emulator: a grasp then re-simulates to other bits on another machine.
 # Against a convex hull it goes through GJK, exact SSE2 (docs/determinism.md). The task's parts and
-# fixtures keep the box primitive: on the table (a plane) and under a convex finger they push and
-# slide as before, where a hull cube yawed under the push (cube_push lost 2% of its episodes).
+# fixtures keep the box primitive, so they rest and slide on the table (a plane) as before: as a hull,
+# the pushed cube yawed off its line (cube_push lost 2% of its episodes, against 1.5% this way).
 BOX_MESH = str(Path(__file__).with_name("meshes") / "box.obj")
 
 
