@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -136,8 +135,7 @@ def ablate(goldens: list[str], cpu: str, progress) -> dict:
 
 # -- cost -----------------------------------------------------------------------------------------
 def _profiles() -> dict[str, dict]:
-    off = {k: v for k, v in os.environ.items() if k not in numerics.PROFILE_ENV and not k.startswith("_TWINCELL")}
-    return {"profile": numerics.profile_env(), "off": {**off, "TWINCELL_NUMERICS": "off"}}
+    return {"profile": numerics.profile_env(), "off": {**numerics.plain_env(), "TWINCELL_NUMERICS": "off"}}
 
 
 def cost(progress) -> dict:

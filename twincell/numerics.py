@@ -38,8 +38,8 @@ from collections.abc import Mapping
 from twincell.errors import TwincellError
 
 __all__ = ["PROFILE", "PROFILE_ENV", "REQUIRED_FLAGS", "PERCEPTION_FLAGS", "ProfileWarning", "UnsupportedCPU",
-           "ensure", "status", "machine", "compare", "check_cpu", "profile_env", "warn_if_inactive", "pin_opencv",
-           "pin_torch"]
+           "ensure", "status", "machine", "compare", "check_cpu", "profile_env", "plain_env", "warn_if_inactive",
+           "pin_opencv", "pin_torch"]
 
 PROFILE = "twincell-numerics/1"
 
@@ -57,6 +57,8 @@ PROFILE_ENV: Mapping[str, str] = {
     "GALLIUM_OVERRIDE_CPU_CAPS": "sse4.1",
     "TWINCELL_NUMERICS": PROFILE,
 }
+
+_REEXEC = "_TWINCELL_NUMERICS_REEXEC"  # set on the re-executed process, so that it never loops
 
 #: CPU features every twincell process needs (Linux /proc/cpuinfo names), with the reason.
 REQUIRED_FLAGS: Mapping[str, str] = {
@@ -82,6 +84,13 @@ def profile_env(base: Mapping[str, str] | None = None) -> dict[str, str]:
     env = dict(os.environ if base is None else base)
     env.update(PROFILE_ENV)
     return env
+
+
+def plain_env(base: Mapping[str, str] | None = None) -> dict[str, str]:
+    """``base`` (default: this process's environment) without the profile's variables: what a process
+    started outside twincell would have (to measure or test the difference)."""
+    return {k: v for k, v in (os.environ if base is None else base).items()
+            if k not in PROFILE_ENV and k != _REEXEC}
 
 
 def _start_environ() -> dict[str, str]:
@@ -184,13 +193,16 @@ def ensure(argv: list[str] | None = None) -> None:
     """Re-execute this interpreter under the profile unless it started under it. Call it first thing
     at an entry point, before numpy, torch or OpenCV load. ``TWINCELL_NUMERICS=off`` opts out (a
     warning says so once the cores run)."""
-    if os.environ.get("TWINCELL_NUMERICS") == "off" or status()["active"]:
+    if os.environ.get("TWINCELL_NUMERICS") == "off":
         return
-    if os.environ.get("_TWINCELL_NUMERICS_REEXEC") == PROFILE:  # exec'd once already: do not loop
-        warnings.warn(f"could not start under the numerics profile ({status()['differs']})", ProfileWarning, 2)
+    st = status()
+    if st["active"]:
+        return
+    if os.environ.get(_REEXEC) == PROFILE:  # exec'd once already: do not loop
+        warnings.warn(f"could not start under the numerics profile ({st['differs']})", ProfileWarning, 2)
         return
     env = profile_env()
-    env["_TWINCELL_NUMERICS_REEXEC"] = PROFILE
+    env[_REEXEC] = PROFILE
     args = list(sys.orig_argv if argv is None else argv)
     sys.stdout.flush()
     sys.stderr.flush()
@@ -204,11 +216,14 @@ def warn_if_inactive() -> None:
     """One warning per process that did not start under the profile (opted out with
     ``TWINCELL_NUMERICS=off`` too). The cores call it when built."""
     global _WARNED
-    if _WARNED or status()["active"]:
+    if _WARNED:
+        return
+    st = status()
+    if st["active"]:
         return
     _WARNED = True
     warnings.warn("this process did not start under twincell's numerics profile "
-                  f"({', '.join(sorted(status()['differs']))} differ): its results may differ in the last bits "
+                  f"({', '.join(sorted(st['differs']))} differ): its results may differ in the last bits "
                   "from another machine's. Run it through `twincell`, `bash scripts/test.sh`, or "
                   "`python -m twincell.numerics exec -- CMD`", ProfileWarning, stacklevel=2)
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import warnings
@@ -13,7 +12,7 @@ import pytest
 
 from twincell import numerics
 
-_NO_PROFILE = {k: v for k, v in os.environ.items() if k not in numerics.PROFILE_ENV and not k.startswith("_TWINCELL")}
+_NO_PROFILE = numerics.plain_env()
 
 _PROBE = """
 import json, warnings, numpy as np
