@@ -19,7 +19,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from planning import kinematics, zu3  # noqa: E402
-from twin import Cell, CellConfig  # noqa: E402
+from twin.cell import Cell, CellConfig  # noqa: E402
 
 
 def physics_steps_per_second(seconds: float) -> dict:

@@ -21,6 +21,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from capture.session import SessionConfig, run_session  # noqa: E402
+from twincell.spec import CellSpec  # noqa: E402
 
 TASKS = ("pick_place", "drawer_open", "light_switch", "button_press", "cube_push")
 PAPER_TABLE4 = {  # (task, motion) -> success out of 30, the paper's Table 4 (its real cell)
@@ -35,9 +36,7 @@ def run(tasks, motions, episodes, seed, ground_truth, out_dir: Path, progress) -
     for task in tasks:
         for motion in motions:
             t0 = time.time()
-            summary = run_session(SessionConfig(task=task, motion=motion, episodes=episodes, seed=seed,
-                                                record=str(out_dir / f"{task}_{motion}.mcap"), record_images=False,
-                                                ground_truth=ground_truth), progress=lambda _: None)
+            summary = run_session(SessionConfig(spec=CellSpec(task=task, motion=motion), episodes=episodes, seed=seed, record=str(out_dir / f"{task}_{motion}.mcap"), record_images=False, ground_truth=ground_truth), progress=lambda _: None)
             eps = summary["episodes"]
             ok = [e for e in eps if e["outcome"] == "success"]
             row = {"task": task, "motion": motion, "episodes": len(eps),

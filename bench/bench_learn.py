@@ -21,10 +21,11 @@ import numpy as np  # noqa: E402
 
 from learn.envs import EnvConfig, TwinCellEnv  # noqa: E402
 from learn.fast_env import FastVecEnv  # noqa: E402
+from twincell.spec import PlannerParams  # noqa: E402
 
 
 def kinematic_steps_per_second(mode: str, num_envs: int, seconds: float) -> float:
-    env = FastVecEnv(EnvConfig(task="pick_place", mode=mode), num_envs, seed=0)
+    env = FastVecEnv(EnvConfig(planner=PlannerParams(mode=mode)), num_envs, seed=0)
     env.reset()
     rng = np.random.default_rng(0)
     cells, start = 0, time.perf_counter()
@@ -35,7 +36,7 @@ def kinematic_steps_per_second(mode: str, num_envs: int, seconds: float) -> floa
 
 
 def twin_steps_per_second(seconds: float) -> float:
-    env = TwinCellEnv(EnvConfig(task="pick_place", mode="pure"))
+    env = TwinCellEnv(EnvConfig(planner=PlannerParams(mode="pure")))
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     cells, start = 0, time.perf_counter()
@@ -54,7 +55,7 @@ def ppo_steps_per_second(steps: int) -> float:
 
     torch.set_num_threads(2)
     with tempfile.TemporaryDirectory() as out:
-        summary = train(TrainConfig(env=EnvConfig(task="pick_place"), steps=steps, seed=0), out, progress=False)
+        summary = train(TrainConfig(env=EnvConfig(), steps=steps, seed=0), out, progress=False)
     return summary["cell_steps"] / summary["wall_clock_s"]
 
 

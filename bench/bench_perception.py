@@ -7,10 +7,11 @@ project root importable (installed editable, or ``PYTHONPATH=.``). Needs a Vulka
 enough) to render the frames. The target is 12 fps for the whole perception of one frame (goal 30); the
 live path's latency goal (issue 5) wants it well under 20 ms.
 
-Stages (each frame's time is split by timing the core's stage functions; ``other`` is the rest):
-``mask`` (world heights, workspace, robot exclusion, colour classes, depth edges: ``core._masks``),
-``cloud`` (each mask's Open3D cloud, voxel-thinned: ``core._cloud``), ``registration`` (global search,
-Open3D ICP, outline refinement and the plate fits), ``labels`` (the top-10 view scores per model).
+Stages (each frame's time is split by timing the stage functions where perception's modules call them;
+``other`` is the rest): ``mask`` (world heights, workspace, robot exclusion, colour classes, depth edges:
+``masks._masks``), ``cloud`` (each mask's Open3D cloud, voxel-thinned: ``fitting._cloud``),
+``registration`` (global search, Open3D ICP, outline refinement and the plate fits), ``labels`` (the top-10
+view scores per model).
 The per-frame figures are medians over the frames; ``fps`` is frames over total time; the ``cpu`` figures
 are the same from this process's CPU time (other load on a shared machine inflates wall-clock time, not
 these). Perception runs Open3D on one thread (deterministic, and faster for these small clouds).
@@ -28,6 +29,8 @@ import numpy as np
 
 try:
     import capture.perception.core as core
+    import capture.perception.fitting as fitting
+    import capture.perception.tracking as tracking
     from capture.perception import DepthNoise, PerceptionConfig, SapienCameraSource, perceive
     from capture.perception.evaluate import robot_boxes
     from twin.cell import Cell, CellConfig
@@ -39,6 +42,7 @@ TARGET_FPS, GOAL_FPS = 12.0, 30.0
 STAGES = {"mask": ("_masks",), "cloud": ("_cloud",),
           "registration": ("fit_model", "fit_plate", "plate_view", "_outline", "_mount_levers"),
           "labels": ("label_score",)}
+CALLERS = (core, tracking, fitting)  # the modules that call the stage functions, each through its own name
 
 
 def _frames(task: str, n: int, motion: str, seed: int):
@@ -54,15 +58,21 @@ def _frames(task: str, n: int, motion: str, seed: int):
 
 
 class _StageClock:
-    """Wraps the core's stage functions with timers (the core itself has no clock)."""
+    """Wraps the stage functions with timers where perception's modules call them (perception itself has
+    no clock)."""
 
     def __init__(self) -> None:
         self.spent: dict[str, float] = defaultdict(float)
-        self._saved = {}
+        self._saved = []
         for stage, names in STAGES.items():
             for name in names:
-                self._saved[name] = getattr(core, name)
-                setattr(core, name, self._timed(stage, self._saved[name]))
+                callers = [module for module in CALLERS if hasattr(module, name)]
+                if not callers:
+                    raise AttributeError(f"no perception module calls the stage function {name!r}")
+                for module in callers:
+                    fn = getattr(module, name)
+                    self._saved.append((module, name, fn))
+                    setattr(module, name, self._timed(stage, fn))
 
     def _timed(self, stage, fn):
         def timed(*args, **kwargs):
@@ -78,8 +88,8 @@ class _StageClock:
         return out
 
     def close(self) -> None:
-        for name, fn in self._saved.items():
-            setattr(core, name, fn)
+        for module, name, fn in self._saved:
+            setattr(module, name, fn)
 
 
 def measure(frames, config: PerceptionConfig, repeat: int) -> dict:

@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from capture.logfile import LogReader  # noqa: E402
 from capture.messages import Detections, RobotCommand, TwinState  # noqa: E402
+from twincell.spec import CellSpec  # noqa: E402
 
 
 def frame_latencies(log: str | Path) -> dict:
@@ -111,8 +112,7 @@ def main() -> int:
         log = str(Path(tempfile.mkdtemp()) / "session.mcap")
         episodes = max(1, int(args.seconds // 60) + 1)  # a pick_place episode lasts 15-75 s of cell time
         t0 = time.time()
-        summary = run_session(SessionConfig(task=args.task, episodes=episodes, record=log, clock=args.clock,
-                                             cpu_latency_us=args.cpu_latency),
+        summary = run_session(SessionConfig(spec=CellSpec(task=args.task), episodes=episodes, record=log, clock=args.clock, cpu_latency_us=args.cpu_latency),
                               progress=(lambda _: None) if args.json else print)
         rec = summary["recorder"] or {}
         session = {"wall_s": round(time.time() - t0, 1), "episodes": summary["episodes"],

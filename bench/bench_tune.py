@@ -34,7 +34,7 @@ def main() -> None:
 
     from learn.envs import EnvConfig
     from learn.evaluate import evaluate, evaluate_kinematic
-    from learn.reward import RewardConfig
+    from twincell.spec import CellSpec, PlannerParams
     from learn.tune import TASKS, TuneConfig, mean_metrics, tune
     from learn.tune_report import write_report
 
@@ -73,8 +73,8 @@ def main() -> None:
                 for t in TASKS}
     final = {"params": best["params"], "iteration": best["number"], "kinematic": {}, "twin": {}}
     for task in TASKS:
-        env = EnvConfig(task=task, d_t=best["params"]["D_T"], d_s=best["params"]["D_S"], task_zone=config.task_zone,
-                        reward=RewardConfig(d_f=best["params"]["D_F"]))
+        env = EnvConfig(spec=CellSpec(task=task), planner=PlannerParams(
+            d_t=best["params"]["D_T"], d_f=best["params"]["D_F"], d_s=best["params"]["D_S"], task_zone=config.task_zone))
         final["kinematic"][task] = evaluate_kinematic(policies[task], env, episodes=args.episodes,
                                                       seed=args.final_seed)
     final["kinematic_mean"] = mean_metrics(final["kinematic"])
@@ -82,8 +82,8 @@ def main() -> None:
     twin_start = time.perf_counter()
     if not args.skip_twin:
         for task in TASKS:
-            env = EnvConfig(task=task, d_t=best["params"]["D_T"], d_s=best["params"]["D_S"], task_zone=config.task_zone,
-                            reward=RewardConfig(d_f=best["params"]["D_F"]))
+            env = EnvConfig(spec=CellSpec(task=task), planner=PlannerParams(
+                d_t=best["params"]["D_T"], d_f=best["params"]["D_F"], d_s=best["params"]["D_S"], task_zone=config.task_zone))
             final["twin"][task] = evaluate(policies[task], env, episodes=args.episodes, seed=args.final_seed,
                                            workers=1, progress=False)
             print(f"twin {task}: {final['twin'][task]}", flush=True)

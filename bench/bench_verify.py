@@ -23,6 +23,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from twincell.spec import CellSpec
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
@@ -47,7 +48,7 @@ def main() -> int:
     if path is None:
         path = str(Path(tempfile.mkdtemp(prefix="bench_verify_")) / "pp.mcap")
         print(f"recording {path} (two ground-truth pick_place episodes)...", file=sys.stderr)
-        run_session(SessionConfig(task="pick_place", episodes=2, record=path, ground_truth=True),
+        run_session(SessionConfig(spec=CellSpec(task="pick_place"), episodes=2, record=path, ground_truth=True),
                     progress=lambda _: None)
     began = time.perf_counter()
     log = LoggedSession(path, images=False)

@@ -20,15 +20,15 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 from capture.bus import Bus, BusConfig, free_port
 from capture.messages import EpisodeEvent, EpisodeOutcome, LOG_FORMAT_VERSION
 from capture.nodes.base import SessionSettings
-from planning.adaptive import TASK_ZONE
 from twincell.errors import ConfigError, TwincellError
+from twincell.spec import CellSpec, PlannerParams
 
 __all__ = ["SessionConfig", "run_session", "OUTCOME_NAMES", "session_metadata"]
 
@@ -44,9 +44,11 @@ class SessionError(TwincellError):
 
 @dataclass(frozen=True)
 class SessionConfig:
-    task: str = "pick_place"
-    obstacle: str | None = "plate"
-    motion: str = "1d"
+    """A session: the cell (``spec``), the planner (``planner``, with ``policy``), the episodes, the
+    log, the bus and the clock."""
+
+    spec: CellSpec = field(default_factory=CellSpec)
+    planner: PlannerParams = field(default_factory=PlannerParams)
     episodes: int = 1
     seed: int = 0
     record: str = "session.mcap"
@@ -54,17 +56,12 @@ class SessionConfig:
     cell: str = "cell0"
     connect: tuple[str, ...] = ()        # a router or another peer to join (other machines' cells)
     port: int = 0                        # the session peer's loopback port (0: any free one)
-    planner_mode: str = "adaptive"
-    d_t: float = 0.29
-    d_s: float = 0.037
-    task_zone: float = TASK_ZONE         # planning.adaptive's task zone radius, m (0: the paper's switch)
     policy: str | None = None
     clock: str = "lockstep"
     realtime_priority: int = 10          # realtime: SCHED_FIFO priority of perception, twin, planner (0: none)
     cpu_latency_us: int = 0              # realtime: the CPU wake-up latency they ask the kernel for (-1: none)
     split_size_mb: float | None = None
     split_duration_s: float | None = None
-    max_steps: int = 1500
     record_images: bool = True           # False: every topic but the camera's colour and depth (long runs)
     camera_hz: float = 12.0
     width: int = 640
@@ -107,15 +104,15 @@ def session_metadata(config: SessionConfig, settings: SessionSettings) -> dict[s
         except importlib_metadata.PackageNotFoundError:
             versions[name] = "not installed"
     versions["python"] = sys.version.split()[0]
-    policy = {"mode": config.planner_mode}
-    if config.planner_mode != "geometry":
+    policy = {"mode": config.planner.mode}
+    if config.planner.mode != "geometry":
         from learn.shipped import shipped_policy
 
-        path = Path(config.policy) if config.policy else shipped_policy(config.task)
+        path = Path(config.policy) if config.policy else shipped_policy(config.spec.task)
         policy.update({"path": str(path), "sha256": _sha256(path)})
     return {
         "session": {"config": json.dumps(settings.to_dict(), sort_keys=True), "log_format": LOG_FORMAT_VERSION,
-                    "task": config.task, "obstacle": str(config.obstacle), "motion": config.motion,
+                    "task": config.spec.task, "obstacle": str(config.spec.obstacle), "motion": config.spec.motion,
                     "episodes": str(config.episodes), "source": settings.source, "clock": config.clock},
         "seeds": {"seed": str(config.seed), "episode_seeds": json.dumps(list(settings.seeds))},
         "versions": versions,
@@ -182,13 +179,17 @@ def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
     port = config.port or free_port()
     hub = f"tcp/127.0.0.1:{port}"
     node_bus = BusConfig(cell=config.cell, connect=(hub, *config.connect)).to_dict()
-    planner = {"mode": config.planner_mode, "d_t": config.d_t, "d_s": config.d_s, "task_zone": config.task_zone,
-               "policy": config.policy}
-    settings = SessionSettings(bus=node_bus, task=config.task, obstacle=config.obstacle, motion=config.motion,
+    p = config.planner
+    # The log's planner record: D_F only where it is not the paper's, so that logs of the default
+    # planner read as they always have.
+    planner = {"mode": p.mode, "d_t": p.d_t, "d_s": p.d_s, "task_zone": p.task_zone, "policy": config.policy,
+               **({"d_f": p.d_f} if p.d_f != PlannerParams().d_f else {})}
+    spec = config.spec
+    settings = SessionSettings(bus=node_bus, task=spec.task, obstacle=spec.obstacle, motion=spec.motion,
                                episodes=config.episodes, seeds=tuple(config.seeds()),
                                source="truth" if config.ground_truth else "perception", planner=planner,
                                clock=config.clock, realtime_priority=config.realtime_priority,
-                               cpu_latency_us=config.cpu_latency_us, max_steps=config.max_steps, camera_hz=config.camera_hz,
+                               cpu_latency_us=config.cpu_latency_us, max_steps=spec.max_steps, camera_hz=config.camera_hz,
                                width=config.width, height=config.height, foreign=config.foreign,
                                foreign_steps=tuple(config.foreign_steps))
     from capture.nodes.configs import plant_config
@@ -232,7 +233,7 @@ def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
         nodes["plant"] = _Node("plant", [py, "-m", "capture.nodes", "plant", "--config", str(settings_path)], logdir)
         if on_running is not None:
             on_running({name: n.proc.pid for name, n in nodes.items()})
-        progress(f"session: {config.task}, obstacle {config.obstacle} {config.motion}, {config.episodes} episode(s), "
+        progress(f"session: {spec.task}, obstacle {spec.obstacle} {spec.motion}, {config.episodes} episode(s), "
                  f"twin fed by {'the plant (ground truth)' if config.ground_truth else 'perception'}; log {record}")
         while True:
             sample = episodes_sub.get(timeout=0.2)

@@ -79,18 +79,20 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
     import numpy as np
     import torch
 
-    from learn.control import GeometryController, observation_batch, rl_goal_batch
     from learn.kinematic_cell import KinematicCell
     from learn.policy import load_policy
-    from planning.adaptive import DroHistory, geometry_mask
+    from planning.adaptive import DroHistory, drives_geometry, switch_distance
+    from planning.control import GeometryController, observation_batch, rl_goal_batch
+    from planning.stages import Stage
 
     policy = load_policy(policy_path, config.task)
     seeds = np.array(eval_seeds(seed, episodes))
-    cell = KinematicCell(config.task, episodes, obstacle=config.obstacle, motion=config.motion,
-                         distance_noise=config.distance_noise)
+    spec, p = config.spec, config.planner
+    cell = KinematicCell(spec.task, episodes, obstacle=spec.obstacle, motion=spec.motion,
+                         distance_noise=spec.distance_noise)
     cell.rng = np.random.default_rng(seed)
     cell.reset(np.ones(episodes, bool), seeds)
-    controllers = [GeometryController(config.task, config.d_s) for _ in range(episodes)]
+    controllers = [GeometryController(config.task, p.d_s) for _ in range(episodes)]
     done = np.zeros(episodes, bool)
     outcomes: list[EpisodeOutcome | None] = [None] * episodes
     rng = np.random.default_rng(seed)
@@ -104,16 +106,16 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
             action = policy.actor(torch.from_numpy(obs)).numpy()
         action = action + std * rng.normal(size=action.shape)
         action = np.clip(action, -1, 1)
-        goal, grip = rl_goal_batch(s.tcp_pose, action, config.d_s, cell.grasp_task & (s.stage == 3), s.d_gt)
-        geometry = geometry_mask(s.d_ro, config.d_t, s.stage, s.d_gt, s.d_gp, config.reward.d_f, config.task_zone,
-                                 d_ro.closing()) if config.mode == "adaptive" else np.zeros(episodes, bool)
+        goal, grip = rl_goal_batch(s.tcp_pose, action, p.d_s, cell.grasp_task & (s.stage == Stage.EXECUTING), s.d_gt)
+        d_switch = switch_distance(p.d_t, s.stage, s.d_gt, s.d_gp, p.d_f, p.task_zone, d_ro.closing())
+        geometry = drives_geometry(p.mode, s.d_ro, d_switch)
         for i in np.flatnonzero(geometry & ~done):
             goal[i], grip[i], _ = controllers[i].command_from(s.tcp_pose[i], s.grasp_pose[i], s.goal_position[i],
                                                               s.stage[i])
         cell.step(~done, goal, grip)
         s = cell.observe(~done)
         d_ro.push(s.d_ro, ~done)
-        finished = ~done & (s.success | s.collided | (s.step >= config.max_steps))
+        finished = ~done & (s.success | s.collided | (s.step >= spec.max_steps))
         for i in np.flatnonzero(finished):
             outcomes[i] = EpisodeOutcome(task=config.task, seed=int(seeds[i]), steps=int(s.step[i]),
                                          success=bool(s.success[i]), collision=bool(s.collided[i] and not s.success[i]),

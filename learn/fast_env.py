@@ -12,11 +12,12 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
-from learn.control import ACT_DIM, OBS_DIM, GeometryController, observation_batch, rl_goal_batch
 from learn.envs import TRAIN_SEED_LIMIT, EnvConfig
 from learn.kinematic_cell import BatchState, KinematicCell
-from learn.reward import StepEvents, reward_terms
-from planning.adaptive import DroHistory, geometry_mask
+from learn.reward import reward_terms
+from planning.adaptive import DroHistory, drives_geometry, switch_distance
+from planning.control import ACT_DIM, OBS_DIM, GeometryController, observation_batch, rl_goal_batch
+from planning.stages import Stage, step_events
 
 __all__ = ["FastVecEnv", "ShardedVecEnv"]
 
@@ -46,13 +47,14 @@ class FastVecEnv(_WholeVecEnv):
     def __init__(self, config: EnvConfig, num_envs: int = 16, seed: int = 0) -> None:
         self.config = config
         self.render_mode = None
-        self.cell = KinematicCell(config.task, num_envs, obstacle=config.obstacle, motion=config.motion,
-                                  distance_noise=config.distance_noise)
+        spec = config.spec
+        self.cell = KinematicCell(spec.task, num_envs, obstacle=spec.obstacle, motion=spec.motion,
+                                  distance_noise=spec.distance_noise)
         self.cell.rng = np.random.default_rng(seed + 7919)
         super().__init__(num_envs, spaces.Box(-5.0, 5.0, (OBS_DIM,), np.float32),
                          spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32))
         self._episode_seeds = np.random.default_rng(seed)
-        self.controllers = [GeometryController(config.task, config.d_s) for _ in range(num_envs)]
+        self.controllers = [GeometryController(config.task, config.planner.d_s) for _ in range(num_envs)]
         self.d_ro = DroHistory(num_envs)
         self.returns = np.zeros(num_envs)
         self.cell_steps = np.zeros(num_envs, int)
@@ -65,26 +67,26 @@ class FastVecEnv(_WholeVecEnv):
         self.cell.step(rows, goal, gripper_open)
         after = self.cell.observe(rows)
         self.d_ro.push(after.d_ro, rows)
-        events = StepEvents(collided=after.collided & ~before.collided,
-                            arrived=(after.stage >= 2) & (before.stage == 1),
-                            manipulated=(after.stage == 3) & (before.stage < 3), finished=after.success)
-        r = reward_terms(after.stage, after.d_gt, after.d_gp, after.d_ro, events, self.config.reward).total
+        events = step_events(before.stage, after.stage, after.success, after.collided, before.collided)
+        r = reward_terms(after.stage, after.d_gt, after.d_gp, after.d_ro, events, self.config.planner.d_f,
+                         self.config.reward).total
         reward += np.where(rows, r, 0.0)
         self.cell_steps += rows
         return after
 
     def _finished(self, state: BatchState) -> np.ndarray:
-        return state.success | state.collided | (state.step >= self.config.max_steps)
+        return state.success | state.collided | (state.step >= self.config.spec.max_steps)
 
     def _geometry(self, rows: np.ndarray, state: BatchState, reward: np.ndarray) -> BatchState:
         """Geometry steps for ``rows`` while D_ro is above the switch distance (none in pure mode: there
         the policy acts on every step)."""
-        if self.config.mode == "pure":
+        if self.config.planner.mode == "pure":
             return state
         while True:
-            c = self.config
-            geo = rows & ~self._finished(state) & geometry_mask(state.d_ro, c.d_t, state.stage, state.d_gt, state.d_gp,
-                                                                c.reward.d_f, c.task_zone, self.d_ro.closing())
+            p = self.config.planner
+            d_switch = switch_distance(p.d_t, state.stage, state.d_gt, state.d_gp, p.d_f, p.task_zone,
+                                       self.d_ro.closing())
+            geo = rows & ~self._finished(state) & drives_geometry(p.mode, state.d_ro, d_switch)
             if not geo.any():
                 return state
             goal = np.repeat(np.eye(4)[None], self.num_envs, axis=0)
@@ -102,7 +104,7 @@ class FastVecEnv(_WholeVecEnv):
             seeds = self._episode_seeds.integers(TRAIN_SEED_LIMIT, size=int(rows.sum()))
             self.cell.reset(rows, seeds)
             for i in np.flatnonzero(rows):
-                self.controllers[i] = GeometryController(self.config.task, self.config.d_s)
+                self.controllers[i] = GeometryController(self.config.task, self.config.planner.d_s)
             self.returns[rows] = 0.0
             self.cell_steps[rows] = 0
             state = self.cell.observe(rows)
@@ -132,8 +134,8 @@ class FastVecEnv(_WholeVecEnv):
         reward = np.zeros(self.num_envs)
         steps_before = self.cell_steps.copy()
         everyone = np.ones(self.num_envs, bool)
-        goal, grip = rl_goal_batch(before.tcp_pose, self._actions, self.config.d_s,
-                                   self.cell.grasp_task & (before.stage == 3), before.d_gt)
+        goal, grip = rl_goal_batch(before.tcp_pose, self._actions, self.config.planner.d_s,
+                                   self.cell.grasp_task & (before.stage == Stage.EXECUTING), before.d_gt)
         state = self._advance(everyone, goal, grip, before, reward)
         state = self._geometry(everyone, state, reward)
         self.returns += reward

@@ -20,8 +20,9 @@ from planning.kinematics import fk_frames, ik_nearest_batch, tcp_to_flange
 from twin import distance
 from twin.obstacle import OBSTACLE_SHAPES, rail_position, sample_motion
 from twin.robot import FINGER_BASE_Z, part_boxes
+from planning.stages import GRASP_TASKS, Stage, next_stage
 from twin.tasks import (BICYL_HALF_HEIGHT, CUBE_HALF, FINGERTIP_BELOW_TCP, TARGET_REGION, ButtonPress, CubePush,
-                        DrawerOpen, LightSwitch, Stage, next_stage)
+                        DrawerOpen, LightSwitch)
 
 __all__ = ["KinematicCell", "BatchState"]
 
@@ -62,7 +63,7 @@ class KinematicCell:
     def __init__(self, task: str, n: int, obstacle: str | None = "plate", motion: str = "1d",
                  distance_noise: float = 0.0, robot_vertices: int = 6, obstacle_vertices: int = 9) -> None:
         self.task, self.n, self.motion = task, n, motion
-        self.grasp_task = task in ("pick_place", "drawer_open", "light_switch")
+        self.grasp_task = task in GRASP_TASKS
         self.obstacle = obstacle
         self.half = np.asarray(OBSTACLE_SHAPES[obstacle]) / 2 if obstacle else None
         self.noise = distance_noise
@@ -191,7 +192,7 @@ class KinematicCell:
         if len(idx) == 0:
             return
         q, ok = ik_nearest_batch(tcp_to_flange(tcp_goal[idx]), self.q[idx])
-        # Joint moves are not speed-limited here: the twin limits them (learn.control.JointMotion).
+        # Joint moves are not speed-limited here: the twin limits them (planning.control.JointMotion).
         self.q[idx] = np.where(ok[:, None], np.clip(q, zu3.LOWER, zu3.UPPER), self.q[idx])
         self.open_cmd[idx] = gripper_open[idx]
         target_finger = np.where(gripper_open[idx], zu3.FINGER_TRAVEL, 0.0)

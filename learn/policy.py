@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from learn.control import ACT_DIM, OBS_DIM
+from planning.control import ACT_DIM, OBS_DIM
 from twincell import numerics
 from twincell.errors import TwincellError
 

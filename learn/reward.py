@@ -14,38 +14,28 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from planning.stages import StepEvents
 from twincell.errors import ConfigError
 
-__all__ = ["RewardConfig", "RewardTerms", "StepEvents", "reward_terms", "obstacle_penalty"]
+__all__ = ["RewardConfig", "RewardTerms", "reward_terms", "obstacle_penalty"]
 
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """λ1..λ4 of §4.2.1, the safety distance D_F (BO result 0.18 m) and the reward factor α."""
+    """λ1..λ4 of §4.2.1 and the reward factor α. The safety distance D_F of Eq. 11 is a planner
+    parameter (``twincell.spec.PlannerParams``): the task zone's switch uses it too."""
 
     lambda1: float = 0.3
     lambda2: float = 0.3
     lambda3: float = 0.1
     lambda4: float = 1.0
-    d_f: float = 0.18
     alpha: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("lambda1", "lambda2", "lambda3", "lambda4", "d_f", "alpha"):
+        for name in ("lambda1", "lambda2", "lambda3", "lambda4", "alpha"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
                 raise ConfigError(f"reward {name} must be a positive number, got {value!r}")
-
-
-@dataclass(frozen=True)
-class StepEvents:
-    """The events of one step: each phase reward is paid once, on the step it happens (bools, or
-    boolean arrays with one entry per environment)."""
-
-    collided: bool = False
-    arrived: bool = False       # P_Arrive: D_gt < 3 mm reached (entering stage 2)
-    manipulated: bool = False   # P_Manipulate: grabbed or touched (entering stage 3)
-    finished: bool = False      # P_Finish: the task's success predicate became true
 
 
 @dataclass(frozen=True)
@@ -72,7 +62,8 @@ def obstacle_penalty(d_ro, d_f: float):
     return float(out) if out.ndim == 0 else out
 
 
-def reward_terms(stage, d_gt, d_gp, d_ro, events: StepEvents, config: RewardConfig = RewardConfig()) -> RewardTerms:
+def reward_terms(stage, d_gt, d_gp, d_ro, events: StepEvents, d_f: float,
+                 config: RewardConfig = RewardConfig()) -> RewardTerms:
     """Every term of Eq. 9 for one step, and their total scaled by α. Scalars give floats; arrays of
     stages, distances and event flags (one entry per environment) give arrays."""
     stage_a = np.asarray(stage)
@@ -80,7 +71,7 @@ def reward_terms(stage, d_gt, d_gp, d_ro, events: StepEvents, config: RewardConf
         raise ConfigError(f"stage must be 1 (approaching), 2 (manipulating) or 3 (executing), got {stage!r}")
     c = config
     r_a = np.where(stage_a < 3, c.lambda1 - np.asarray(d_gt, dtype=float), 0.0)
-    r_o = np.asarray(obstacle_penalty(d_ro, c.d_f))
+    r_o = np.asarray(obstacle_penalty(d_ro, d_f))
     r_e = np.where(stage_a == 3, c.lambda2 + c.lambda3 * (c.lambda4 - np.asarray(d_gp, dtype=float)), 0.0)
     r_s0 = np.where(events.collided, -1.0, 0.0)
     r_s1 = np.where(events.arrived, 1.0, 0.0)

@@ -18,8 +18,8 @@ from pathlib import Path
 
 from learn.policy import file_sha256
 from learn.shipped import MANIFEST, POLICY_DIR, read_manifest
+from twincell.spec import TASK_NAMES
 
-TASKS = ("pick_place", "drawer_open", "light_switch", "button_press", "cube_push")
 
 
 def _run(cmd: list[str]) -> dict:
@@ -89,7 +89,7 @@ def main() -> None:
     parser.add_argument("--eval-only", action="store_true",
                         help="re-evaluate the shipped files (after a change to the twin or the controller)")
     args = parser.parse_args()
-    tasks = TASKS if args.tasks == ["all"] else args.tasks
+    tasks = TASK_NAMES if args.tasks == ["all"] else args.tasks
     manifest = read_manifest()
     for task in tasks:
         if args.eval_only:

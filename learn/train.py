@@ -175,8 +175,8 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, command: 
         env_fns = [_make_env(config.env, rank, config.seed) for rank in range(config.n_envs)]
         vec = SubprocVecEnv(env_fns) if config.n_envs > 1 else DummyVecEnv(env_fns)
         vec.seed(config.seed)
-    label = f"{config.env.mode} {config.algo.upper()}"
-    meta = {"task": config.env.task, "algo": config.algo, "mode": config.env.mode, "label": label,
+    label = f"{config.env.planner.mode} {config.algo.upper()}"
+    meta = {"task": config.env.task, "algo": config.algo, "mode": config.env.planner.mode, "label": label,
             "env": config.env.to_dict(), "seed": config.seed, "backend": config.backend}
     recorder = _Recorder(out, config.steps, config.checkpoint_every, meta, progress)
 
@@ -214,7 +214,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, command: 
     policy_path = out / "policy.policy"
     recorder.save(model, policy_path)
     recorder.write_curve()
-    summary = {"policy": str(policy_path), "task": config.env.task, "algo": config.algo, "mode": config.env.mode,
+    summary = {"policy": str(policy_path), "task": config.env.task, "algo": config.algo, "mode": config.env.planner.mode,
                "cell_steps": recorder.cell_steps, "agent_steps": recorder.agent_steps,
                "episodes": len(recorder.episodes), "wall_clock_s": round(wall, 1), "seed": config.seed,
                "command": command or " ".join(sys.argv), "env": config.env.to_dict()}
@@ -227,7 +227,7 @@ def _save_sac(model, path: Path, meta: dict) -> Path:
     import torch
     from torch import nn
 
-    from learn.control import ACT_DIM, OBS_DIM
+    from planning.control import ACT_DIM, OBS_DIM
     from learn.policy import POLICY_FORMAT, Actor, write_policy
 
     linears = [m for m in model.actor.latent_pi if isinstance(m, nn.Linear)]

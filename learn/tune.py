@@ -38,7 +38,9 @@ from typing import Any
 
 import numpy as np
 
+from learn.seeds import derived_seed
 from twincell.errors import ConfigError, TwincellError, UnknownNameError, check_keys
+from twincell.spec import TASK_NAMES, CellSpec, PlannerParams
 
 __all__ = [
     "PARAMS", "TUNE_FORMAT", "SearchSpace", "Weights", "TuneConfig", "TrialSpec", "StudyMismatch",
@@ -49,7 +51,6 @@ __all__ = [
 TUNE_FORMAT = 1  # version of the study record kept in the journal's study attributes
 STUDY_NAME = "twincell-tune"
 PARAMS = ("D_T", "D_F", "D_S")
-TASKS = ("pick_place", "drawer_open", "light_switch", "button_press", "cube_push")
 METRICS = ("success_rate", "overtime_rate", "collision_rate")
 
 
@@ -136,7 +137,7 @@ class Weights:
 
 @dataclass(frozen=True)
 class TuneConfig:
-    tasks: tuple[str, ...] = TASKS
+    tasks: tuple[str, ...] = TASK_NAMES
     space: SearchSpace = field(default_factory=SearchSpace)
     weights: Weights = field(default_factory=Weights)
     trials: int = 20  # at most this many iterations (failed ones count)
@@ -161,8 +162,8 @@ class TuneConfig:
         if not tasks:
             raise ConfigError("tune needs at least one task")
         for t in tasks:
-            if t not in TASKS:
-                raise UnknownNameError("task", t, TASKS)
+            if t not in TASK_NAMES:
+                raise UnknownNameError("task", t, TASK_NAMES)
         if len(set(tasks)) != len(tasks):
             raise ConfigError(f"a task is named twice in {list(tasks)}")
         object.__setattr__(self, "tasks", tasks)
@@ -252,11 +253,6 @@ def promote(value: float, competing: Sequence[float], eta: int = 3) -> bool:
     return value <= ranked[k]
 
 
-def derived_seed(seed: int, *path: int) -> int:
-    """A 31-bit seed for (study seed, iteration, stage, ...), independent across paths."""
-    return int(np.random.SeedSequence([seed, *path]).generate_state(1)[0] & 0x7FFFFFFF)
-
-
 def within_of_best(values: Sequence[float], best: float, fraction: float = 0.05) -> int | None:
     """How many evaluations until the best-so-far is within ``fraction`` of ``best`` (1-based)."""
     running = math.inf
@@ -315,14 +311,14 @@ def train_and_evaluate(spec: TrialSpec) -> dict:
 
     from learn.envs import EnvConfig
     from learn.evaluate import evaluate_kinematic
-    from learn.reward import RewardConfig
     from learn.train import TrainConfig, train
 
     torch.set_num_threads(1)
     per_task, policies, train_steps, eval_steps, wall = {}, {}, 0, 0, 0.0
     for task in spec.tasks:
-        env = EnvConfig(task=task, obstacle=spec.obstacle, motion=spec.motion, d_t=spec.params["D_T"],
-                        d_s=spec.params["D_S"], task_zone=spec.task_zone, reward=RewardConfig(d_f=spec.params["D_F"]))
+        env = EnvConfig(spec=CellSpec(task=task, obstacle=spec.obstacle, motion=spec.motion),
+                        planner=PlannerParams(d_t=spec.params["D_T"], d_f=spec.params["D_F"], d_s=spec.params["D_S"],
+                                              task_zone=spec.task_zone))
         config = TrainConfig(env=env, steps=spec.steps, seed=spec.seed, n_envs=spec.n_envs,
                              checkpoint_every=spec.steps + 1, init=spec.init.get(task))
         summary = train(config, Path(spec.out_dir) / task, progress=False, command="twincell tune")

@@ -14,7 +14,9 @@ from __future__ import annotations
 import optuna
 from optuna.samplers import GPSampler
 
+from learn.seeds import derived_seed
 from twincell.errors import TwincellError
+
 
 __all__ = ["DeterministicGPSampler", "iteration_of"]
 
@@ -37,8 +39,6 @@ class DeterministicGPSampler(GPSampler):
         self._base_seed = seed
 
     def _reset(self, study, trial, salt: int) -> None:
-        from learn.tune import derived_seed
-
         k = iteration_of(study, trial)
         self._rng.rng.seed(derived_seed(self._base_seed, k, salt))
         self._gprs_cache_list = None  # fit the kernel from its default start, not from the last fit

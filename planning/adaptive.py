@@ -2,7 +2,7 @@
 
 The paper switches on D_ro alone: the straight line while D_ro > D_T, the policy otherwise. Its policy
 also approaches and manipulates; ours only avoids (it may not lower the gripper below
-``learn.control.RL_FLOOR``), so with D_ro ≤ D_T the gripper never reached a target that a slowly
+``planning.control.RL_FLOOR``), so with D_ro ≤ D_T the gripper never reached a target that a slowly
 drifting plate kept within D_T of it (the 2D overtimes). The task zone closes that gap: within
 ``task_zone`` metres of where the stage's manipulation happens (the grasp while approaching and
 manipulating, D_gt; the goal while executing, D_gp) the switch distance is the reward's safety distance
@@ -20,13 +20,14 @@ from enum import Enum
 
 import numpy as np
 
-__all__ = ["Mode", "choose_mode", "switch_distance", "geometry_mask", "DroHistory", "TASK_ZONE", "CLOSING_HORIZON"]
+from planning.stages import Stage
+from planning.zu3 import CONTROL_PERIOD
+
+__all__ = ["Mode", "switch_distance", "drives_geometry", "DroHistory", "TASK_ZONE", "CLOSING_HORIZON"]
 
 TASK_ZONE = 0.15  # m: the task zone's radius about the grasp (stages 1-2) or the goal (stage 3)
 CLOSING_HORIZON = 1.0  # s: how far ahead the task zone looks at an obstacle closing in
 CLOSING_WINDOW = 6  # control steps of D_ro its closing speed is fitted over (0.3 s at 20 Hz)
-CONTROL_DT = 0.05  # s: one control step (the cell's 20 Hz)
-_EXECUTING = 3  # twin.tasks.Stage.EXECUTING (planning/ does not import the twin)
 
 
 class Mode(str, Enum):
@@ -34,38 +35,26 @@ class Mode(str, Enum):
     RL = "rl"
 
 
-def _check(d_t: float, d_f: float, task_zone: float) -> None:
-    if not d_t > 0:
-        raise ValueError(f"switch distance D_T must be a positive distance in metres, got {d_t!r}")
-    if not d_f > 0:
-        raise ValueError(f"safety distance D_F must be a positive distance in metres, got {d_f!r}")
-    if not task_zone >= 0:
-        raise ValueError(f"task_zone must be a radius in metres, >= 0 (0: the paper's switch), got {task_zone!r}")
-
-
 def switch_distance(d_t: float, stage=0, d_gt=np.inf, d_gp=np.inf, d_f: float = 0.18, task_zone: float = 0.0,
                     closing=0.0):
     """The switch distance in force: D_T, or D_F + ``closing``·CLOSING_HORIZON (at most D_T) within
     ``task_zone`` of the stage's manipulation point; ``closing`` is the speed (m/s, >= 0) at which D_ro
     is falling. Broadcasts over arrays of stages and distances (many cells at once)."""
-    _check(d_t, d_f, task_zone)
-    d_task = np.where(np.asarray(stage) >= _EXECUTING, d_gp, d_gt)
+    d_task = np.where(np.asarray(stage) >= Stage.EXECUTING, d_gp, d_gt)
     near = d_task < task_zone
     out = np.where(near, np.minimum(d_t, d_f + np.maximum(0.0, closing) * CLOSING_HORIZON), d_t)
     return float(out) if out.ndim == 0 else out
 
 
-def geometry_mask(d_ro, d_t: float, stage=0, d_gt=np.inf, d_gp=np.inf, d_f: float = 0.18,
-                  task_zone: float = 0.0, closing=0.0) -> np.ndarray:
-    """True where the geometry planner drives: D_ro above the switch distance in force."""
-    return np.asarray(d_ro) > switch_distance(d_t, stage, d_gt, d_gp, d_f, task_zone, closing)
-
-
-def choose_mode(d_ro: float, d_t: float, stage: int = 0, d_gt: float = np.inf, d_gp: float = np.inf,
-                d_f: float = 0.18, task_zone: float = 0.0, closing: float = 0.0) -> Mode:
-    """GEOMETRY while D_ro is above the switch distance in force (the straight line is safe to take), RL
-    otherwise. With the defaults this is the paper's rule: D_ro > D_T."""
-    return Mode.GEOMETRY if bool(geometry_mask(d_ro, d_t, stage, d_gt, d_gp, d_f, task_zone, closing)) else Mode.RL
+def drives_geometry(mode: str, d_ro, d_switch):
+    """Where the geometry planner drives the next step, per planner mode: always (``geometry``), never
+    (``pure``: the policy acts on every step), or while D_ro is above the switch distance in force
+    (``adaptive``, the paper's method). Broadcasts over arrays of cells."""
+    if mode == "geometry":
+        return np.ones(np.shape(d_ro), bool)
+    if mode == "pure":
+        return np.zeros(np.shape(d_ro), bool)
+    return np.asarray(d_ro) > d_switch
 
 
 class DroHistory:
@@ -76,7 +65,7 @@ class DroHistory:
     def __init__(self, n: int = 1) -> None:
         self.values = np.zeros((n, CLOSING_WINDOW))
         self._fresh = np.ones(n, bool)  # cells whose next D_ro starts an episode
-        t = np.arange(CLOSING_WINDOW) * CONTROL_DT
+        t = np.arange(CLOSING_WINDOW) * CONTROL_PERIOD
         self._weights = (t - t.mean()) / np.sum((t - t.mean()) ** 2)
 
     def _rows(self, rows) -> np.ndarray:

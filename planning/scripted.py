@@ -13,6 +13,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from planning.geometry import cartesian_step, pose_error
+from planning.stages import GRASP_TASKS
 
 __all__ = ["PlannerObservation", "ScriptState", "Phase", "SCRIPTS", "EXECUTE_PHASE", "scripted_step", "resync", "push_lost"]
 
@@ -147,7 +148,6 @@ SCRIPTS: dict[str, tuple[Phase, ...]] = {
 
 # Index of each script's first Executing phase (after the grab or the touch), for ``resync``.
 EXECUTE_PHASE = {"pick_place": 3, "drawer_open": 3, "light_switch": 3, "button_press": 2, "cube_push": 2}
-_GRASP_TASKS = ("pick_place", "drawer_open", "light_switch")
 # Tasks that push a free target ahead of the closed fingers: the policy, avoiding, can leave it behind or
 # knock it off its line, and a push resumed from there would miss it or drive it the wrong way.
 _PUSH_TASKS = ("cube_push",)
@@ -180,7 +180,7 @@ def resync(task: str, state: ScriptState, stage: int, obs: PlannerObservation) -
         return _resync_push(state, execute, obs)
     if stage == 3 and state.phase < execute:
         return ScriptState(phase=execute, anchor=state.anchor)
-    if stage < 3 and state.phase >= execute and task in _GRASP_TASKS:
+    if stage < 3 and state.phase >= execute and task in GRASP_TASKS:
         return _start(obs)
     return state
 

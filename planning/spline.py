@@ -16,7 +16,7 @@ from planning import zu3
 
 __all__ = ["CONTROL_DT", "StepInterpolation", "interpolate_step", "CubicJointSpline"]
 
-CONTROL_DT = 1.0 / 20.0  # policy / control period (s)
+CONTROL_DT = zu3.CONTROL_PERIOD  # policy / control period (s)
 _VEL_TOL = 1e-9  # rad/s of slack so a move planned exactly at the limit is not flagged
 
 

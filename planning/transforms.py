@@ -32,6 +32,7 @@ __all__ = [
     "vec6_to_pose",
     "apply_delta",
     "rotation_angle",
+    "down_pose",
 ]
 
 # Below this angle the Rodrigues coefficients switch to their Taylor series, where the closed forms
@@ -262,3 +263,12 @@ def apply_delta(
     dpos = _as_vec(dpos, 3, "dpos")
     drot = _as_vec(drot, 3, "drot")
     return make_pose(rotvec_to_matrix(drot) @ T[..., :3, :3], T[..., :3, 3] + dpos)
+
+
+def down_pose(position, yaw: float = 0.0) -> np.ndarray:
+    """TCP pose with the gripper pointing down (tool z = -world z), fingers closing along world x rotated by yaw."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    m = np.eye(4)
+    m[:3, :3] = np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
+    m[:3, 3] = position
+    return m

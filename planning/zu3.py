@@ -24,6 +24,8 @@ __all__ = [
     "FINGER_TRAVEL",
     "HOME_Q",
     "HOME_TCP",
+    "CONTROL_HZ",
+    "CONTROL_PERIOD",
 ]
 
 
@@ -54,6 +56,10 @@ JOINT_NAMES: tuple[str, ...] = tuple(j.name for j in JOINTS)
 LOWER = np.array([j.lower for j in JOINTS])
 UPPER = np.array([j.upper for j in JOINTS])
 VELOCITY = np.array([j.velocity for j in JOINTS])
+
+# The cell's control rate: the planner sends the controller one joint command every 50 ms.
+CONTROL_HZ = 20
+CONTROL_PERIOD = 1.0 / CONTROL_HZ  # s
 
 # The tool centre point (between the fingertips of the two-finger gripper) along the flange's z axis.
 TCP_OFFSET = 0.100

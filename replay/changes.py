@@ -5,7 +5,7 @@ from __future__ import annotations
 __all__ = ["PLANNER_FIELDS", "parse_changes"]
 
 # name on the command line (the paper's symbols, case-insensitive) -> PlannerConfig field
-PLANNER_FIELDS = {"d_t": "d_t", "d_s": "d_s", "task_zone": "task_zone", "mode": "mode", "policy": "policy",
+PLANNER_FIELDS = {"d_t": "d_t", "d_f": "d_f", "d_s": "d_s", "task_zone": "task_zone", "mode": "mode", "policy": "policy",
                   "stochastic": "stochastic"}
 
 
@@ -19,14 +19,14 @@ def parse_changes(items: list[str]) -> dict:
         name, sep, value = item.partition("=")
         key = PLANNER_FIELDS.get(name.strip().lower())
         if not sep or key is None:
-            raise ConfigError(f"--set {item!r}: expected NAME=VALUE with NAME one of D_T, D_S, task_zone, mode, "
+            raise ConfigError(f"--set {item!r}: expected NAME=VALUE with NAME one of D_T, D_F, D_S, task_zone, mode, "
                               "policy, stochastic")
         value = value.strip()
-        if key in ("d_t", "d_s", "task_zone"):
+        if key in ("d_t", "d_f", "d_s", "task_zone"):
             try:
                 out[key] = float(value)
             except ValueError:
-                raise ConfigError(f"--set {item!r}: {name} must be a number of metres (D_T, task_zone) or a step size "
+                raise ConfigError(f"--set {item!r}: {name} must be a number of metres (D_T, D_F, task_zone) or a step size "
                                   "(D_S)") from None
         elif key == "stochastic":
             if value.lower() not in ("true", "false", "1", "0"):

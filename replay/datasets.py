@@ -16,12 +16,11 @@ tests replay them and fail otherwise.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
-import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,7 +28,7 @@ from twincell import numerics
 from twincell.errors import ConfigError, TwincellError
 
 __all__ = ["Golden", "GOLDEN", "MANIFEST", "FIELDS", "catalog", "filter_rows", "load_manifest", "bless",
-           "cmd_datasets"]
+           "show"]
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = 1
@@ -199,20 +198,6 @@ def filter_rows(rows: list[dict], where: list[str]) -> list[dict]:
     return [r for r in rows if all(_matches(r.get(f), v) for f, v in clauses)]
 
 
-def _fmt(value, spec: str = "") -> str:
-    return "-" if value is None else format(value, spec)
-
-
-def _print_rows(rows: list[dict]) -> None:
-    print(f"{'name':<18}{'ep':>3}  {'task':<13}{'obstacle':<12}{'motion':<7}{'outcome':<11}{'seed':>11}"
-          f"{'seconds':>8}{'steps':>6}{'MB':>7}  {'images':<8}{'status':<11}{'manifest'}")
-    for r in rows:
-        print(f"{r['name']:<18}{_fmt(r['episode']):>3}  {_fmt(r['task']):<13}{_fmt(r['obstacle']):<12}"
-              f"{_fmt(r['motion']):<7}{_fmt(r['outcome']):<11}{_fmt(r['seed']):>11}{_fmt(r['duration'], '.2f'):>8}"
-              f"{_fmt(r['steps']):>6}{r['size'] / 1e6:>7.2f}  {_fmt(r['images']):<8}{r['status']:<11}"
-              f"{_fmt(r['manifest'])}")
-
-
 def _resolve(name: str, directory: Path) -> Path:
     for candidate in (Path(name), directory / name, directory / f"{name}.mcap"):
         if candidate.is_file():
@@ -253,14 +238,6 @@ def _halts(path: Path) -> list[bool]:
     return out
 
 
-def _session_config(golden: Golden, record: Path):
-    from capture.session_cli import session_config
-    from twincell.cli import build_parser
-
-    args = build_parser().parse_args(["session", *golden.args, "--record", str(record)])
-    return session_config(args)
-
-
 def _check(golden: Golden, episodes: list[dict], halts: list[bool]) -> str | None:
     """Why the episode does not show what it should, or None."""
     if len(episodes) != 1:
@@ -272,8 +249,11 @@ def _check(golden: Golden, episodes: list[dict], halts: list[bool]) -> str | Non
     return None
 
 
-def bless(directory: str | Path, only: list[str] | None = None, progress=print) -> dict:
+def bless(directory: str | Path, session_config: Callable[[list[str]], object], only: list[str] | None = None,
+          progress=print) -> dict:
     """Regenerate the golden episodes (``only``: these names) into the folder and rewrite its manifest.
+    ``session_config`` makes the SessionConfig of a ``twincell session`` command line (the arguments
+    after the verb): the manifest's commands are then exactly what ran.
     A log is replaced only when its session completed and it still shows what it is there for (its
     outcome, its halt); the manifest keeps the other entries (re-hashed).
     Returns {"manifest": ..., "blessed": [names], "problems": {name: why}}."""
@@ -294,7 +274,7 @@ def bless(directory: str | Path, only: list[str] | None = None, progress=print) 
         progress(f"[{i}/{len(chosen)}] {golden.name}: {golden.command(directory)}")
         final, partial = directory / golden.file, directory / f".{golden.name}.blessing.mcap"
         t0 = time.monotonic()
-        summary = run_session(_session_config(golden, partial), progress=lambda line: progress(f"    {line}"))
+        summary = run_session(session_config([*golden.args, "--record", str(partial)]), progress=lambda line: progress(f"    {line}"))
         seconds = round(time.monotonic() - t0, 1)
         if summary["failure"] or summary["interrupted"]:
             problems[golden.name] = summary["failure"] or "interrupted"
@@ -352,46 +332,3 @@ def _image_note(golden: Golden) -> str:
     return f"{'full' if full else 'reduced'}: {size} at {rate} Hz"
 
 
-# -- the verb ----------------------------------------------------------------------------------------------
-def cmd_datasets(args: argparse.Namespace) -> int:
-    if args.action == "list":
-        rows = filter_rows(catalog(args.dir), args.where)
-        if args.json:
-            print(json.dumps(rows))
-        elif rows:
-            _print_rows(rows)
-        else:
-            print(f"no logs in {args.dir}" + (" match " + " and ".join(args.where) if args.where else ""))
-        return 0
-    if args.action == "show":
-        out = show(args.name, args.dir)
-        if args.json:
-            print(json.dumps(out))
-            return 0
-        _print_rows(out["episodes"])
-        info = out["info"]
-        if "error" in info:
-            print(f"\nunreadable: {info['error']}")
-        else:
-            for d in info["damage"]:
-                print(f"\ndamaged at byte {d['offset']}: {d['reason']} (twincell recover {out['file']} -o fixed.mcap)")
-        entry = out["manifest"]
-        if entry is None:
-            print(f"\nnot in {Path(args.dir) / MANIFEST}")
-        else:
-            print(f"\nshows:       {entry.get('shows')}\ncommand:     {entry.get('command')}\n"
-                  f"regenerate:  {entry.get('regenerate')}\nimages:      {entry.get('images')}\n"
-                  f"sha256:      {entry.get('sha256')} ({out['episodes'][0]['manifest']})")
-        return 0
-    if args.action == "bless":
-        quiet = args.json
-        result = bless(args.dir, args.only, progress=(lambda line: None) if quiet else print)
-        if args.json:
-            print(json.dumps(result))
-        else:
-            print(f"\nblessed {len(result['blessed'])}: {', '.join(result['blessed']) or 'none'}; "
-                  f"manifest {Path(args.dir) / MANIFEST}")
-            for name, why in result["problems"].items():
-                print(f"  {name}: {why}", file=sys.stderr)
-        return 1 if result["problems"] else 0
-    raise ConfigError(f"unknown datasets action {args.action!r}")

@@ -5,18 +5,15 @@ state and its D_ro, the mode, the action, the command, and the robot state that 
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
-
 import numpy as np
 from google.protobuf.json_format import MessageToDict
 
 from capture.messages import PlannerMode
 from replay.logged import Logged, LoggedSession
+from replay.timeline import SessionTimeline
 from twincell.errors import ConfigError
 
-__all__ = ["explain", "cmd_explain"]
+__all__ = ["explain"]
 
 MODES = {PlannerMode.PLANNER_MODE_GEOMETRY: "geometry", PlannerMode.PLANNER_MODE_RL: "rl",
          PlannerMode.PLANNER_MODE_HALT: "halt", PlannerMode.PLANNER_MODE_UNSPECIFIED: "unspecified"}
@@ -24,32 +21,21 @@ STAGES = {1: "approaching", 2: "manipulating", 3: "executing"}
 _IMAGE_FIELDS = ("width", "height", "encoding", "step", "frame_id")
 
 
-def _episode_spans(log: LoggedSession) -> list[tuple[int, float, float]]:
-    """(episode, start, end) in log cell time: the episodes one after the other, each from 0 s."""
-    lengths = log.episode_seconds
-    spans, offset = [], 0.0
-    for episode in sorted(set(lengths) | set(log.starts)):
-        length = lengths.get(episode, 0.0)
-        spans.append((episode, offset, offset + length))
-        offset += length
-    return spans
-
-
 def _find(log: LoggedSession, at: float, episode: int | None) -> Logged:
-    spans = _episode_spans(log)
-    if not spans:
+    """The decision in force at ``at``: s of the session's cell time (the episodes end to end), or of
+    ``episode``'s own when it is given."""
+    timeline = SessionTimeline.of_lengths(log.episode_seconds, log.starts)
+    if not timeline.starts:
         raise ConfigError(f"{log.path}: the log holds no planner decisions to explain")
     if episode is not None:
-        match = [s for s in spans if s[0] == episode]
-        if not match:
-            raise ConfigError(f"{log.path}: no episode {episode}; the log has episodes {[s[0] for s in spans]}")
+        if episode not in timeline.starts:
+            raise ConfigError(f"{log.path}: no episode {episode}; the log has episodes {list(timeline.starts)}")
         ep, t = episode, at
     else:
-        total = spans[-1][2]
+        total = timeline.end
         if not 0 <= at <= total:
             raise ConfigError(f"--at {at}: the log covers 0 to {total:.2f} s of cell time")
-        ep, begin, _ = next((s for s in spans if s[1] <= at < s[2]), spans[-1])
-        t = at - begin
+        ep, t = timeline.locate(at)
     decisions = [m for m in log.ordered("planner/decision") if m.message.header.episode == ep]
     before = [m for m in decisions if m.message.header.stamp <= t + 1e-9]
     if not before:
@@ -125,70 +111,3 @@ def switch_name(task_zone: bool) -> str:
     return "the task zone's switch distance" if task_zone else "D_T"
 
 
-def cmd_explain(args: argparse.Namespace) -> int:
-    report = explain(args.log, args.at, args.episode)
-    for warning in report.pop("warnings"):
-        print(f"twincell explain: {warning}", file=sys.stderr)
-    if args.json:
-        print(json.dumps(report))
-        return 0
-    print(f"episode {report['episode']}, cell time {report['cell_time']:.2f} s, step {report['step']}: "
-          f"mode {report['mode']}, stage {report['stage']} — {report['why']}")
-    _print_tree(report["decision"], 1)
-    if report["command"]:
-        c = report["command"]
-        m = c["message"]
-        print(f"  → {_label(c)}: joints {_fmt(m.get('joint_targets', []))}, gripper "
-              f"{'open' if m.get('gripper_open') else 'closed'}{', HOLD' if m.get('hold') else ''}")
-    if report["executed_in"]:
-        e = report["executed_in"]
-        print(f"    → executed: {_label(e)}, step {e['message'].get('step', 0)}, joints "
-              f"{_fmt(e['message'].get('joint_positions', []))}")
-    return 0
-
-
-def _label(node: dict) -> str:
-    return f"{node['topic'].split('/', 2)[2]} #{node['sequence']}"
-
-
-def _print_tree(node: dict, depth: int) -> None:
-    pad = "  " * depth + ("← " if depth > 1 else "")
-    if node.get("missing"):
-        print(f"{pad}{_label(node)}: not in the log")
-        return
-    print(f"{pad}{_label(node)}: {_summary(node['topic'].split('/', 2)[2], node['message'])}")
-    for child in node.get("inputs", []):
-        _print_tree(child, depth + 1)
-
-
-def _summary(suffix: str, m: dict) -> str:
-    def num(key: str) -> float:  # JSON carries infinities as strings
-        return float(m.get(key, 0))
-
-    def seen(key: str) -> str:
-        return "seen" if m.get(key) else "not seen"
-
-    if suffix == "planner/decision":
-        extra = (f", action {_fmt(m['action'])}" if m.get("action") else f", halt: {m['halt_reason']}"
-                 if m.get("halt_reason") else f", phase {m.get('phase', '')}")
-        return (f"{m.get('mode', '')}, D_ro {num('d_ro'):.3f} m, {switch_name(m.get('task_zone'))} "
-                f"{num('d_t'):.3f} m, reward {num('reward'):.3f}{extra}")
-    if suffix == "twin/state":
-        return (f"D_ro {num('d_ro'):.3f} m, D_gt {num('d_gt'):.3f} m, stage {m.get('stage', 0)}, target "
-                f"{seen('target_seen')}, obstacle {seen('obstacle_seen')}, perception age {num('perception_age'):.2f} s")
-    if suffix in ("perception/detections", "plant/truth"):
-        found = ", ".join(f"{d.get('label')} ({float(d.get('score', 0)):.2f}) at "
-                          f"{_fmt(d.get('pose', {}).get('m', [0] * 16)[3::4][:3])}" for d in m.get("detections", []))
-        unknown = f"; {len(m['unknown'])} unknown" if m.get("unknown") else ""
-        return f"frame {m.get('camera_sequence', 0)}: {found or 'nothing'}{unknown}{'; HALT' if m.get('halt') else ''}"
-    if suffix == "robot/state":
-        return f"step {m.get('step', 0)}, joints {_fmt(m.get('joint_positions', []))}, gripper {num('gripper_width'):.3f} m"
-    if suffix in ("camera/color", "camera/depth"):
-        return f"{m.get('width')}x{m.get('height')} {m.get('encoding')}"
-    if suffix == "tf":
-        return f"{len(m.get('transforms', []))} frames"
-    return ", ".join(f"{k}={v}" for k, v in list(m.items())[:4])
-
-
-def _fmt(values) -> str:
-    return "[" + ", ".join(f"{float(v):.3f}" for v in values) + "]"

@@ -27,12 +27,9 @@ log is played as far as it can be read, and the damage is reported in one line.
 
 from __future__ import annotations
 
-import argparse
 import fnmatch
 import itertools
-import json
 import math
-import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -43,7 +40,7 @@ from capture.logfile import Damage, LogMessage, LogReader
 from capture.messages import split_key, topic_key
 from twincell.errors import ConfigError
 
-__all__ = ["PlayConfig", "PlaySummary", "cmd_play", "play", "pace", "select", "topic_matches", "output_key",
+__all__ = ["PlayConfig", "PlaySummary", "play", "pace", "select", "topic_matches", "output_key",
            "SKIPPED_SUFFIXES"]
 
 # Written into the log by the recorder itself at close, never on the bus: not played (see the module doc).
@@ -283,85 +280,4 @@ def play(log: LogReader | str | Path, bus: Bus, config: PlayConfig, *, warn: Cal
 
 # ---------------------------------------------------------------------------------------------- the verb
 
-def _bus_config(args: argparse.Namespace) -> BusConfig:
-    port, connect = int(args.port or 0), tuple(args.connect or ())
-    if not 0 <= port <= 65535:
-        raise ConfigError(f"--port must be a TCP port (1-65535, or 0 to only connect), got {port}")
-    if not port and not connect:
-        raise ConfigError("say where to play to: --connect tcp/HOST:PORT (a recorder, viewer or cell listening "
-                          "there), or --port PORT for them to connect to on loopback")
-    return BusConfig(cell=args.cell or "cell0", listen=(f"tcp/127.0.0.1:{port}",) if port else (), connect=connect)
 
-
-def _log_span_s(path: str | Path) -> float | None:
-    """The log's message time span from its summary (cheap: the footer points at it); None when there is
-    none (a truncated log): the progress bar then runs without a total."""
-    try:
-        from mcap.reader import make_reader
-
-        with open(path, "rb") as f:
-            stats = make_reader(f).get_summary().statistics
-        return max(0, stats.message_end_time - stats.message_start_time) / 1e9
-    except Exception:  # no summary, no statistics, or not readable: only the bar's total is lost
-        return None
-
-
-def cmd_play(args: argparse.Namespace) -> int:
-    """``twincell play``: wire the CLI to ``play`` (bus, progress bar, pause prompt, summary line)."""
-    config = PlayConfig(rate=args.rate, loop=args.loop, topics=tuple(args.topics or ()), start_s=args.start,
-                        cell=args.cell)
-    bus_config = _bus_config(args)
-    reader = LogReader(args.log, strict=False)     # a file that is not MCAP is refused before the bus opens
-    bar = None
-    played = 0
-
-    def warn(text: str) -> None:
-        line = f"twincell play: {text}"
-        if bar is not None:
-            bar.write(line, file=sys.stderr)    # above the bar, which redraws below it
-        else:
-            print(line, file=sys.stderr, flush=True)
-
-    def pause() -> None:
-        at = f" (at {config.start_s:g} s of log)" if config.start_s else ""
-        warn(f"paused before the first message{at}; press Enter to start")
-        sys.stdin.readline()
-
-    def on_message(m: LogMessage, log_s: float) -> None:
-        nonlocal played
-        played += 1
-        if bar is not None and (played % 50 == 0 or log_s - bar.n >= 0.5):
-            bar.set_postfix_str(f"{played} msgs", refresh=False)
-            bar.n = round(log_s, 1)         # set, not added: float steps would drift
-            bar.update(0)
-
-    def on_pass(index: int) -> None:
-        nonlocal bar
-        if args.json:
-            return
-        if bar is not None:
-            bar.reset(total=bar.total)
-            return
-        from tqdm import tqdm       # shown once playing starts: not during the pause or before an error
-
-        span = _log_span_s(args.log)
-        total = None if span is None else round(max(0.0, span - config.start_s), 1)
-        shape = ("{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} log s [{elapsed}<{remaining}{postfix}]"
-                 if total else "{desc}: {n:.1f} log s [{elapsed}{postfix}]")
-        bar = tqdm(total=total, desc="play", bar_format=shape, file=sys.stderr, leave=False, dynamic_ncols=True)
-
-    bus = Bus(bus_config, node="play")
-    try:
-        summary = play(reader, bus, config, warn=warn, before_first=pause if args.paused else None,
-                       on_message=on_message, on_pass=on_pass)
-        time.sleep(0.2)     # the last puts leave before the session closes (close flushed them in tries: insurance)
-    finally:
-        if bar is not None:
-            bar.close()
-        bus.close()
-    if args.json:
-        print(json.dumps(summary.to_dict()))
-    else:
-        print(f"played {summary.messages} messages on {summary.topics} topics: {summary.log_seconds:.1f} s of log "
-              f"in {summary.seconds:.1f} s (rate {summary.rate:g})")
-    return 0

@@ -11,12 +11,9 @@ is reported with the fields that differ and by how much.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import math
 import os
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -26,12 +23,12 @@ from typing import Any
 from capture.cores.convert import Output
 from capture.messages import EpisodeOutcome, Message
 from replay import tolerance
-from replay.changes import parse_changes
 from replay.logged import Logged, LoggedSession, MalformedMessage
+from replay.timeline import foxglove_stamp
 from twincell import numerics
 from twincell.errors import ConfigError
 
-__all__ = ["CORES", "EXIT_CODES", "FieldDiff", "Divergence", "VerifyReport", "verify", "field_diffs", "cmd_verify"]
+__all__ = ["CORES", "EXIT_CODES", "FieldDiff", "Divergence", "VerifyReport", "verify", "field_diffs"]
 
 CORES = ("perception", "twin", "planner", "plant")
 _NOT_RESIMULATED = {"camera/color", "camera/depth", "camera/calibration"}  # the plant's re-run renders nothing
@@ -268,18 +265,14 @@ class _Checker:
         if self.result.first is None or _order(at) < self.result.first.order:
             header = getattr(message, "header", None)
             episode = int(header.episode) if header is not None and hasattr(header, "episode") else 0
-            stamp = float(header.stamp) if header is not None and hasattr(header, "stamp") else _foxglove_stamp(message)
+            stamp = (float(header.stamp) if header is not None and hasattr(header, "stamp")
+                     else foxglove_stamp(message) or 0.0)   # a message without any stamp: 0 s, the report's number
             self.result.first = Divergence(self.name, self.log.key(suffix), int(sequence), episode, stamp,
                                            self.log.since_start(at), kind, fields, _order(at))
 
 
 def _order(logged: Logged) -> tuple[int, int]:
     return logged.raw.publish_time, logged.position
-
-
-def _foxglove_stamp(message: Message) -> float:
-    ts = getattr(message, "timestamp", None)
-    return ts.seconds + ts.nanos * 1e-9 if ts is not None else 0.0
 
 
 # -- the cores -------------------------------------------------------------------------------------
@@ -509,40 +502,8 @@ def _progress(total: int, show: bool):
     return tqdm(total=total, unit="msg", desc="verify", leave=False)
 
 
-def cmd_verify(args: argparse.Namespace) -> int:
-    cores = tuple(c.strip() for c in args.cores.split(",") if c.strip())
-    report = verify(args.log, cores, parse_changes(args.set), progress=not args.json, workers=args.workers,
-                    tolerant=args.tolerance)
-    for warning in report.warnings:
-        print(f"twincell verify: {warning}", file=sys.stderr)
-    if args.json:
-        print(json.dumps(report.to_dict()))
-    else:
-        print(_summary(report))
-    return EXIT_CODES.get(report.verdict, 1)
-
-
 #: verify's exit status per verdict (2 stays the CLI's: a bad argument or an unreadable log).
 EXIT_CODES = {"identical": 0, "diverged": 1, "equivalent": 3, "damaged": 1, "empty": 1}
-
-
-def _summary(report: VerifyReport) -> str:
-    lines = []
-    for name, c in report.cores.items():
-        state = (f"skipped: {c.skipped}" if c.skipped else f"{c.divergent} differ" if c.divergent
-                 else f"{c.equivalent} within tolerance" if c.equivalent else "identical")
-        lines.append(f"  {name:<11}{c.checked:>7} messages  {state}")
-    speed = f", {report.log_seconds / report.seconds:.1f}× real time" if report.seconds > 0 and report.log_seconds else ""
-    first = report.first_divergence
-    equivalent = sum(c.equivalent for c in report.cores.values())
-    largest = ", ".join(f"{k} {v:.2g}" for k, v in sorted(report.max_delta.items(), key=lambda kv: -kv[1])[:4])
-    head = (f"identical: {report.messages_checked} messages re-run in {report.seconds:.1f} s{speed}" if report.identical
-            else f"DIVERGED at {first}" if first
-            else f"equivalent within tolerance: {equivalent} of {report.messages_checked} messages differ in their "
-                 f"last bits (largest Δ: {largest})" if report.verdict == "equivalent"
-            else "damaged: what could be read is identical, the rest was not verified" if report.damaged
-            else "nothing to verify: the log holds no core outputs")
-    return "\n".join([f"{report.log}: {head}", *lines])
 
 
 def _short(v) -> str:

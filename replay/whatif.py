@@ -8,16 +8,13 @@ description); only the planner changes.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
-import sys
 
 from capture.session import OUTCOME_NAMES
-from replay.changes import parse_changes
 from replay.logged import LoggedSession
 
-__all__ = ["whatif", "cmd_whatif"]
+__all__ = ["whatif"]
 
 
 def whatif(path: str, changes: dict, progress: bool = False) -> dict:
@@ -65,23 +62,3 @@ def whatif(path: str, changes: dict, progress: bool = False) -> dict:
             "changed": sum(r["logged"]["outcome"] != r["whatif"]["outcome"] for r in rows)}
 
 
-def cmd_whatif(args: argparse.Namespace) -> int:
-    changes = parse_changes(args.set)
-    if args.policy:
-        changes["policy"] = args.policy
-    report = whatif(args.log, changes, progress=not args.json)
-    for warning in report.pop("warnings"):
-        print(f"twincell whatif: {warning}", file=sys.stderr)
-    if args.json:
-        print(json.dumps(report))
-        return 0
-    was = ", ".join(f"{k}={v}" for k, v in sorted(report["logged_planner"].items()) if k != "reward") or "defaults"
-    now = ", ".join(f"{k}={v}" for k, v in sorted(changes.items())) or "no change"
-    print(f"{args.log}: logged with {was}; what if {now}")
-    print(f"{'episode':>7}{'seed':>12}   {'logged':<18}{'what if':<18}{'min D_ro':>9}{'RL steps':>9}")
-    for r in report["episodes"]:
-        lg, wi = r["logged"], r["whatif"]
-        print(f"{r['episode']:>7}{r['seed']:>12}   {lg['outcome'] + ' @' + str(lg['steps']):<18}"
-              f"{wi['outcome'] + ' @' + str(wi['steps']):<18}{wi['min_d_ro']:>9.3f}{wi['rl_steps']:>9}")
-    print(f"{report['changed']} of {len(report['episodes'])} outcomes changed")
-    return 0

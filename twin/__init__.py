@@ -1,7 +1,5 @@
-"""The SAPIEN twin of the JAKA Zu3 cell (may import numpy, sapien and planning's kinematic facts)."""
+"""The SAPIEN twin of the JAKA Zu3 cell (may import numpy, sapien and planning).
 
-from twin.cell import Cell, CellConfig, CellState, Frame
-from twin.obstacle import MOTIONS, OBSTACLE_SHAPES
-from twin.tasks import TASKS, Stage
-
-__all__ = ["Cell", "CellConfig", "CellState", "Frame", "TASKS", "OBSTACLE_SHAPES", "MOTIONS", "Stage"]
+Importing the package loads nothing: ``twin.obstacle`` and the other SAPIEN-free modules stay cheap
+for the CLI and ``twincell.spec``; ``twin.cell`` is where SAPIEN comes in.
+"""

@@ -23,7 +23,8 @@ from twin import distance
 from twin.build import Materials, add_box, hull_boxes, matrix_pose, pose_matrix
 from twin.obstacle import MOTIONS, OBSTACLE_SHAPES, ObstacleMotion, obstacle_half_extents, sample_motion
 from twin.robot import FINGER_JOINTS, part_boxes, robot_urdf
-from twin.tasks import TASKS, Stage, TaskFixture, make_task, next_stage
+from planning.stages import Stage, next_stage
+from twin.tasks import TASKS, TaskFixture, make_task
 from twincell.errors import ConfigError, RenderingUnavailable, UnknownNameError, check_keys
 
 __all__ = ["CellConfig", "CellState", "Cell", "Frame", "CAMERA_EYE", "CAMERA_TARGET", "camera_pose",
@@ -55,7 +56,7 @@ class CellConfig:
     obstacle: str | None = "plate"  # None: no obstacle in the cell
     motion: str = "1d"
     physics_hz: int = 240
-    control_hz: int = 20
+    control_hz: int = zu3.CONTROL_HZ
     robot_vertices: int = 6
     obstacle_vertices: int = 9
     distance_noise: float = 0.0  # D_n: standard deviation of the Gaussian noise on D_ro, metres
@@ -79,6 +80,12 @@ class CellConfig:
             raise ConfigError(f"image size must be at least 16x16, got {self.width}x{self.height}")
         distance.robot_key_points(self.robot_vertices)
         distance.obstacle_key_vertices(np.eye(4), np.ones(3), self.obstacle_vertices)
+
+    @classmethod
+    def of(cls, spec, **options) -> "CellConfig":
+        """The cell a ``twincell.spec.CellSpec`` describes, with the twin's own ``options`` (render, ...)."""
+        return cls(task=spec.task, obstacle=spec.obstacle, motion=spec.motion, distance_noise=spec.distance_noise,
+                   **options)
 
     @classmethod
     def from_dict(cls, data: dict) -> "CellConfig":

@@ -1,6 +1,6 @@
 """Objects no model knows, for the unknown-object halt: what they are, how one is put into a cell, and
 where in the workspace one may stand. Perception's evaluation and the plant both use them. SAPIEN is
-imported only to build one (the ``twin`` package itself loads it, so the CLI imports this lazily)."""
+imported only to build one, so the CLI reads the kinds without loading the twin."""
 
 from __future__ import annotations
 

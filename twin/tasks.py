@@ -15,48 +15,15 @@ from dataclasses import dataclass
 import numpy as np
 import sapien
 
+from planning.stages import GRASP_TASKS, TASK_NAMES
+from planning.transforms import down_pose
 from twin.build import Materials, add_box, add_cylinder, matrix_pose, pose_matrix
 from twincell.errors import UnknownNameError
 
-__all__ = ["TASKS", "TARGET_REGION", "TaskFixture", "make_task", "Stage", "down_pose", "next_stage"]
+__all__ = ["TASKS", "TARGET_REGION", "TaskFixture", "make_task"]
 
 TARGET_REGION = ((0.35, 0.45), (-0.20, 0.20))
 FINGERTIP_BELOW_TCP = 0.01  # fingertips reach 1 cm past the TCP
-
-
-class Stage:
-    """Stages of paper Table 1."""
-
-    APPROACHING = 1
-    MANIPULATING = 2
-    EXECUTING = 3
-    NAMES = {1: "approaching", 2: "manipulating", 3: "executing"}
-
-
-def next_stage(stage, arrived, manipulated, d_gt, grasp_task: bool):
-    """Table 1's stages from the state, one stage at a time: Approaching until the gripper arrives
-    (D_gt < 3 mm), Manipulating until the target is grabbed with both fingers (or touched), then
-    Executing. Losing a grabbed target drops back to Manipulating, or to Approaching once the gripper
-    is more than 2 cm from it; a touch task stays in Executing. Scalars or arrays (one per cell)."""
-    stage, arrived, manipulated = np.asarray(stage), np.asarray(arrived), np.asarray(manipulated)
-    near = arrived | (np.asarray(d_gt) < 0.02)
-    from_1 = np.where(arrived | manipulated, Stage.MANIPULATING, Stage.APPROACHING)
-    from_2 = np.where(manipulated, Stage.EXECUTING, np.where(near, Stage.MANIPULATING, Stage.APPROACHING))
-    if grasp_task:
-        from_3 = np.where(manipulated, Stage.EXECUTING, np.where(near, Stage.MANIPULATING, Stage.APPROACHING))
-    else:
-        from_3 = np.full_like(stage, Stage.EXECUTING)
-    out = np.where(stage == Stage.APPROACHING, from_1, np.where(stage == Stage.MANIPULATING, from_2, from_3))
-    return int(out) if out.ndim == 0 else out
-
-
-def down_pose(position, yaw: float = 0.0) -> np.ndarray:
-    """TCP pose with the gripper pointing down (tool z = -world z), fingers closing along world x rotated by yaw."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    m = np.eye(4)
-    m[:3, :3] = np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
-    m[:3, 3] = position
-    return m
 
 
 def _yaw_of(pose: np.ndarray) -> float:
@@ -489,6 +456,8 @@ class CubePush(TaskFixture):
 TASKS: dict[str, type[TaskFixture]] = {
     cls.name: cls for cls in (PickPlace, DrawerOpen, LightSwitch, ButtonPress, CubePush)
 }
+# The fixtures are the stage machine's tasks (planning.stages), in its order, grabbing where it grabs.
+assert tuple(TASKS) == TASK_NAMES and all(cls.grasp == (name in GRASP_TASKS) for name, cls in TASKS.items())
 
 
 def make_task(name: str, scene: sapien.Scene, materials: Materials, visual: bool) -> TaskFixture:

@@ -19,8 +19,10 @@ from capture.cores.convert import (Output, Sequencer, detections_message, header
 from capture.messages import (CameraCalibration, FrameTransforms, PosesInFrame, RawImage, SafetyEvent,
                               topic_key)
 from capture.perception.camera import CameraFrame
-from capture.perception.core import PerceptionConfig, PerceptionResult, perceive_stages
+from capture.perception.config import PerceptionConfig
+from capture.perception.core import perceive_stages
 from capture.perception.models import OBSTACLE_LABELS
+from capture.perception.results import PerceptionResult
 from twincell import numerics
 from twincell.errors import ConfigError
 

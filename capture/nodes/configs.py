@@ -10,6 +10,7 @@ from capture.cores.plant import PlantConfig
 from capture.cores.twin_update import TwinConfig
 from capture.nodes.base import SessionSettings
 from learn.reward import RewardConfig
+from twincell.spec import PlannerParams
 
 __all__ = ["cell_name", "plant_config", "perception_config", "twin_config", "planner_config"]
 
@@ -35,8 +36,14 @@ def twin_config(settings: SessionSettings) -> TwinConfig:
 
 
 def planner_config(settings: SessionSettings, **changes) -> PlannerConfig:
-    """The planner's configuration; ``changes`` override planner fields (``d_t``, ``d_s``, ``task_zone``,
-    ``mode``, ``policy``): replay's what-if. A log from before the task zone ran the paper's switch."""
+    """The planner's configuration from the settings' ``planner`` record (a ``PlannerParams``'s fields
+    with ``policy``, as logs carry it); ``changes`` override those fields (``d_t``, ``d_f``, ``d_s``,
+    ``task_zone``, ``mode``, ``policy``, ``stochastic``): replay's what-if. A log from before the task zone
+    ran the paper's switch."""
     p = {"task_zone": 0.0, **settings.planner, **changes}
-    reward = RewardConfig(**p.pop("reward", {}))
-    return PlannerConfig(cell=cell_name(settings), task=settings.task, reward=reward, **p)
+    reward = dict(p.pop("reward", {}))
+    if "d_f" in reward:  # logs and changes name D_F with the reward's terms (Eq. 11)
+        p.setdefault("d_f", reward.pop("d_f"))
+    extra = {k: p.pop(k) for k in ("policy", "stochastic") if k in p}
+    return PlannerConfig(cell=cell_name(settings), task=settings.task, planner=PlannerParams(**p),
+                         reward=RewardConfig(**reward), **extra)

@@ -12,7 +12,7 @@ from capture.cores.perception import PerceptionCore
 from capture.messages import CameraCalibration, EpisodeEvent, FrameTransforms, RawImage, RobotState
 from capture.nodes.base import NodeContext
 from capture.nodes.configs import perception_config
-from capture.perception.fit import open3d
+from capture.perception.clouds import open3d
 
 _TYPES = {"camera/color": RawImage, "camera/depth": RawImage, "camera/calibration": CameraCalibration,
           "tf": FrameTransforms, "robot/state": RobotState, "episode": EpisodeEvent}

@@ -7,9 +7,10 @@ obstacle's result ahead of the rest; ``evaluate`` measures it against the twin's
 
 from capture.perception.camera import (CameraFrame, CameraSource, DepthNoise, RealSenseSource, SapienCameraSource,
                                        apply_depth_noise, realsense_available, realsense_to_frame)
-from capture.perception.core import (Detection, PerceptionConfig, PerceptionResult, UnknownObject, perceive,
-                                    perceive_stages)
+from capture.perception.config import PerceptionConfig
+from capture.perception.core import perceive, perceive_stages
 from capture.perception.models import MODELS, OBSTACLE_LABELS, TARGET_LABELS
+from capture.perception.results import Detection, PerceptionResult, UnknownObject
 
 __all__ = ["CameraFrame", "CameraSource", "DepthNoise", "RealSenseSource", "SapienCameraSource", "apply_depth_noise",
            "realsense_available", "realsense_to_frame", "Detection", "PerceptionConfig", "PerceptionResult",

@@ -11,8 +11,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from capture.perception.camera import DepthNoise, SapienCameraSource
-from capture.perception.core import PerceptionConfig, PerceptionResult, perceive
+from capture.perception.config import PerceptionConfig
+from capture.perception.core import perceive
 from capture.perception.models import MODELS
+from capture.perception.results import PerceptionResult
 from twin.foreign import FOREIGN_KINDS, add_foreign_object, place_foreign
 from twincell.errors import ConfigError
 

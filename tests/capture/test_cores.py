@@ -10,6 +10,7 @@ from capture.cores.planner import PlannerConfig, PlannerCore
 from capture.cores.twin_update import TwinConfig, TwinCore
 from capture.messages import EpisodeOutcome, PlannerMode, RawImage, TwinState
 from learn.envs import TRAIN_SEED_LIMIT
+from twincell.spec import CellSpec, PlannerParams
 
 SEED = TRAIN_SEED_LIMIT + 1  # an evaluation seed: button_press succeeds in 49 steps
 
@@ -43,7 +44,7 @@ def test_planner_core_on_the_plant_reproduces_the_training_environment():
 
     task = "button_press"
     policy = load_policy(shipped_policy(task), task)
-    expected = run_policy_episode(TwinCellEnv(EnvConfig(task=task)), policy, SEED)
+    expected = run_policy_episode(TwinCellEnv(EnvConfig(spec=CellSpec(task=task))), policy, SEED)
     plant = PlantCore(PlantConfig(task=task, camera=False))
     plant.cell = Cell(dataclasses.replace(plant.config.cell_config(), distance_noise=0.005))  # the env's D_n
     planner = PlannerCore(PlannerConfig(task=task), policy=policy)
@@ -64,7 +65,7 @@ def test_twin_fed_true_poses_agrees_with_the_plant():
     """The twin never reads the plant's state, only its messages; on true poses it sees what the plant does."""
     plant = PlantCore(PlantConfig(task="pick_place", camera=False))
     twin = TwinCore(TwinConfig(task="pick_place", source="truth", distance_noise=0.0))
-    planner = PlannerCore(PlannerConfig(task="pick_place", mode="geometry"))
+    planner = PlannerCore(PlannerConfig(planner=PlannerParams(mode="geometry"), task="pick_place"))
     out = plant.start_episode(0, SEED)
     twin.start_episode(out[0].message, 0)
     planner.start_episode(out[0].message, 0)
@@ -120,7 +121,7 @@ def test_plant_refuses_a_command_for_another_step():
 
 def test_planner_holds_on_a_halt_and_until_the_target_is_seen():
     plant = PlantCore(PlantConfig(task="pick_place", camera=False))
-    planner = PlannerCore(PlannerConfig(task="pick_place", mode="geometry"))
+    planner = PlannerCore(PlannerConfig(planner=PlannerParams(mode="geometry"), task="pick_place"))
     out = plant.start_episode(0, 3)
     planner.start_episode(out[0].message, 0)
     robot = _by(out)["robot/state"]
@@ -145,7 +146,7 @@ def test_the_decision_names_the_switch_distance_in_force():
     for zone, d_gt, d_switch, mode in ((0.15, 0.10, 0.18, PlannerMode.PLANNER_MODE_GEOMETRY),
                                        (0.15, 0.30, 0.29, PlannerMode.PLANNER_MODE_RL),
                                        (0.0, 0.10, 0.29, PlannerMode.PLANNER_MODE_RL)):
-        planner = PlannerCore(PlannerConfig(task="pick_place", task_zone=zone))
+        planner = PlannerCore(PlannerConfig(planner=PlannerParams(task_zone=zone), task="pick_place"))
         planner.start_episode(out[0].message, 0)
         state = _direct(plant.state, 0)
         state.d_gt, state.d_ro = d_gt, 0.25
@@ -273,7 +274,7 @@ def test_twin_does_not_take_a_target_that_jumps_behind_the_fingers():
     from capture.cores.convert import header
     from capture.messages import Detection, Detections, RobotState
     from planning.kinematics import ik_tcp_nearest
-    from twin.tasks import down_pose
+    from planning.transforms import down_pose
 
     plant = PlantCore(PlantConfig(task="drawer_open", camera=False))
     twin = TwinCore(TwinConfig(task="drawer_open", distance_noise=0.0))
@@ -317,6 +318,6 @@ def test_a_log_from_before_the_task_zone_replays_on_the_papers_switch():
 
     old = SessionSettings(task="pick_place", seeds=(SEED,),
                           planner={"mode": "adaptive", "d_t": 0.29, "d_s": 0.037, "policy": None})
-    assert planner_config(old).task_zone == 0.0
-    assert planner_config(SessionSettings(seeds=(SEED,), planner={"task_zone": 0.15})).task_zone == 0.15
-    assert planner_config(old, task_zone=0.1).task_zone == 0.1  # what-if --set task_zone=0.1
+    assert planner_config(old).planner.task_zone == 0.0
+    assert planner_config(SessionSettings(seeds=(SEED,), planner={"task_zone": 0.15})).planner.task_zone == 0.15
+    assert planner_config(old, task_zone=0.1).planner.task_zone == 0.1  # what-if --set task_zone=0.1

@@ -39,10 +39,10 @@ def test_foreign_argument_parsing():
 
     args = build_parser().parse_args(["session", "--task", "button_press", "--foreign", "box", "--foreign-steps", "3:9",
                                       "--width", "320", "--height", "240", "--camera-hz", "4", "--max-steps", "50"])
-    from capture.session_cli import session_config
+    from twincell.verbs.session import session_config
 
     config = session_config(args)
-    assert (config.foreign, config.foreign_steps, config.width, config.height, config.camera_hz, config.max_steps) == \
+    assert (config.foreign, config.foreign_steps, config.width, config.height, config.camera_hz, config.spec.max_steps) == \
         ("box", (3, 9), 320, 240, 4.0, 50)
     assert session_config(build_parser().parse_args(["session", "--task", "button_press", "--foreign", "sphere"])) \
         .foreign_steps == (20, 60)
@@ -91,7 +91,7 @@ def test_foreign_object_is_in_the_world_and_the_camera_between_a_and_b_and_perce
 def _commands_down_onto(plant, xy, steps: int):
     """Joint targets that take the TCP from above ``xy`` down to 2 cm over the table in ``steps`` steps."""
     from planning.kinematics import ik_tcp_nearest
-    from twin.tasks import down_pose
+    from planning.transforms import down_pose
 
     q = plant.state.qpos
     path = []

@@ -162,7 +162,7 @@ EYE = np.array([0.80, -0.50, 0.50])  # the cell's camera
 def _visible_points(model, theta, rng, sigma=0.0, n=600):
     """Points where the camera's rays first meet the model (a synthetic depth view), with Gaussian noise
     of ``sigma`` along each ray, as a D435i's depth noise."""
-    from capture.perception.fit import _body_pose, model_raycast
+    from capture.perception.sdf import _body_pose, model_raycast
 
     aim = model.samples @ _body_pose(model, theta)[:3, :3].T + theta[:3]
     aim = aim[rng.choice(len(aim), n)] + rng.normal(0, 0.004, (n, 3))
@@ -175,7 +175,7 @@ def _visible_points(model, theta, rng, sigma=0.0, n=600):
 
 
 def test_sdf_jacobian_matches_finite_differences():
-    from capture.perception.fit import model_sdf, model_sdf_jac
+    from capture.perception.sdf import model_sdf, model_sdf_jac
 
     rng = np.random.default_rng(0)
     for model in MODELS.values():
@@ -194,7 +194,7 @@ def test_sdf_jacobian_matches_finite_differences():
 
 
 def test_raycast_lands_on_the_model_surface():
-    from capture.perception.fit import model_raycast, model_sdf
+    from capture.perception.sdf import model_raycast, model_sdf
 
     rng = np.random.default_rng(1)
     for model in MODELS.values():
@@ -207,7 +207,8 @@ def test_raycast_lands_on_the_model_surface():
 
 
 def test_open3d_icp_recovers_a_displaced_pose():
-    from capture.perception.fit import icp_refine, point_cloud
+    from capture.perception.clouds import point_cloud
+    from capture.perception.refine import icp_refine
 
     rng = np.random.default_rng(2)
     for label in ("cube", "bicylinder", "drawer_handle", "switch_lever"):
@@ -229,7 +230,8 @@ def test_open3d_icp_gives_the_same_bytes_every_call():
     # Open3D sums ICP's normal equations in a TBB parallel_reduce: on two threads its split, and so the
     # last bits of the pose, changed from call to call (4 distinct results in 60 repeats here) until perception
     # limited Open3D to one thread.
-    from capture.perception.fit import icp_refine, open3d, point_cloud
+    from capture.perception.clouds import open3d, point_cloud
+    from capture.perception.refine import icp_refine
 
     rng = np.random.default_rng(4)
     model = MODELS["bicylinder"]
@@ -246,7 +248,7 @@ def test_open3d_icp_gives_the_same_bytes_every_call():
 def test_projective_refinement_has_no_noise_bias():
     """Depth noise runs along the camera rays; fitting each point along its own ray keeps the bicylinder's
     yaw unbiased where nearest-surface residuals pull it toward the far side."""
-    from capture.perception.fit import refine_projective
+    from capture.perception.refine import refine_projective
 
     model = MODELS["bicylinder"]
     errors = []
@@ -264,7 +266,7 @@ def test_projective_refinement_has_no_noise_bias():
 
 
 def test_least_unseen_plate_wins_a_near_tie():
-    from capture.perception.core import _prefer_compact_plate
+    from capture.perception.fitting import _prefer_compact_plate
 
     scores = {"plate": 0.80, "plate-large": 0.83, "bar": 0.50}
     _prefer_compact_plate(scores, {"plate": 0.07, "plate-large": 0.17, "bar": 0.2})
@@ -361,6 +363,7 @@ def test_the_obstacle_is_tracked_on_a_window_around_its_last_fit_and_found_afres
     import sapien
 
     import capture.perception.core as core
+    import capture.perception.tracking as tracking
     from capture.perception.camera import SapienCameraSource
     from capture.perception.evaluate import robot_boxes
     from twin.cell import Cell, CellConfig
@@ -374,7 +377,13 @@ def test_the_obstacle_is_tracked_on_a_window_around_its_last_fit_and_found_afres
     frame, boxes = source.read(), robot_boxes(cell)
     windows = []
     masks = core._masks
-    monkeypatch.setattr(core, "_masks", lambda *a: windows.append(a[3] if len(a) > 3 else None) or masks(*a))
+
+    def spy(*a):
+        windows.append(a[3] if len(a) > 3 else None)
+        return masks(*a)
+
+    monkeypatch.setattr(tracking, "_masks", spy)  # the tracked obstacle's window
+    monkeypatch.setattr(core, "_masks", spy)  # the whole frame
     tracked, whole = perceive_stages(frame, PerceptionConfig(), boxes, {"plate": last.params})
     (u0, v0, u1, v1), full = windows
     assert full is None and (u1 - u0) * (v1 - v0) < 0.25 * 640 * 480  # a window first, then the whole frame
@@ -474,10 +483,10 @@ def test_tracked_frames_meet_the_targets_and_a_wrong_prior_is_not_believed():
 
 @pytest.mark.render
 def test_perceive_verb_prints_the_json_report(capsys):
-    from capture.perception.cli import add_perceive_parser
+    from twincell.verbs import perceive as verb
 
-    parser = argparse.ArgumentParser()
-    add_perceive_parser(parser.add_subparsers(dest="verb"))
+    parser = argparse.ArgumentParser()  # the verb wired as twincell.cli.build_parser wires each one
+    verb.add_parser(parser.add_subparsers(dest="verb")).set_defaults(func=verb.run)
     args = parser.parse_args(["perceive", "--task", "cube_push", "--frames", "2", "--seed", "3", "--foreign", "box", "--json"])
     assert args.func(args) == 0
     out = json.loads(capsys.readouterr().out)

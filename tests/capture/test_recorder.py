@@ -262,11 +262,9 @@ def test_sigkill_leaves_readable_chunks_and_recover_rebuilds(tmp_path, capsys):
     assert [a.name for a in log.attachments()] == ["robot.urdf"]
 
     # the CLI verb over the same library call
-    from capture.record_cli import add_record_parsers
+    from twincell.cli import build_parser
 
-    parser = argparse.ArgumentParser(prog="twincell")
-    add_record_parsers(parser.add_subparsers(dest="verb"))
-    args = parser.parse_args(["recover", str(out), "-o", str(tmp_path / "cli.mcap"), "--json"])
+    args = build_parser().parse_args(["recover", str(out), "-o", str(tmp_path / "cli.mcap"), "--json"])
     assert args.func(args) == 0
     assert json.loads(capsys.readouterr().out)["messages"] == report.messages
 
@@ -360,11 +358,9 @@ def test_config_errors_are_clear(tmp_path):
         RecorderConfig(output="x.mcap", split_size_mb=0)
     with pytest.raises(ConfigError, match="unknown recorder config keys"):
         RecorderConfig.from_dict({"output": "x.mcap", "splitsize": 3})
-    from capture.record_cli import add_record_parsers
+    from twincell.cli import build_parser
 
-    parser = argparse.ArgumentParser(prog="twincell")
-    add_record_parsers(parser.add_subparsers(dest="verb"))
-    args = parser.parse_args(["record", "-o", str(tmp_path / "r.mcap")])
+    args = build_parser().parse_args(["record", "-o", str(tmp_path / "r.mcap")])
     with pytest.raises(ConfigError, match="--connect"):
         args.func(args)
 

@@ -18,6 +18,7 @@ from mcap.reader import make_reader
 from capture.bus import free_port
 from capture.messages import Detections, PlannerDecision, RobotCommand, TwinState
 from capture.session import SessionConfig, run_session
+from twincell.spec import CellSpec
 
 pytestmark = pytest.mark.slow
 
@@ -39,7 +40,7 @@ def _rerun_print(log, tmp_path):
 
 def test_ground_truth_session_is_recorded_whole_with_provenance(tmp_path):
     log = tmp_path / "gt.mcap"
-    summary = run_session(SessionConfig(task="button_press", episodes=2, record=str(log), ground_truth=True),
+    summary = run_session(SessionConfig(spec=CellSpec(task="button_press"), episodes=2, record=str(log), ground_truth=True),
                           progress=lambda _: None)
     assert summary["failure"] is None and not summary["interrupted"]
     assert [e["outcome"] for e in summary["episodes"]] == ["success", "success"]
@@ -96,7 +97,7 @@ def test_perception_session_live_subscriber_and_bad_payloads(tmp_path):
     the session runs; garbage published onto the command topic is counted and the session goes on."""
     port = free_port()
     log = tmp_path / "live.mcap"
-    config = SessionConfig(task="button_press", episodes=1, record=str(log), port=port, cell="t1", max_steps=40)
+    config = SessionConfig(spec=CellSpec(task="button_press", max_steps=40), episodes=1, record=str(log), port=port, cell="t1")
     result = {}
     thread = threading.Thread(target=lambda: result.update(run_session(config, progress=lambda _: None)))
     thread.start()
@@ -140,7 +141,7 @@ def test_a_dead_node_is_reported_and_the_log_kept(tmp_path):
         pids.update(started)
         threading.Timer(3.0, lambda: os.kill(started["twin"], signal.SIGKILL)).start()
 
-    summary = run_session(SessionConfig(task="pick_place", episodes=5, record=str(log), ground_truth=True),
+    summary = run_session(SessionConfig(spec=CellSpec(task="pick_place"), episodes=5, record=str(log), ground_truth=True),
                           progress=lambda _: None, on_running=kill_twin)
     assert summary["failure"] and "twin" in summary["failure"]
     # the session stopped with its twin: the episode in flight and the ones after it never finished
@@ -208,8 +209,7 @@ def test_realtime_session_acts_on_the_obstacle_ahead_and_replays_exactly(tmp_pat
                 pass
         policies["cpu_latency"] = _cpu_latency()
 
-    config = SessionConfig(task="button_press", episodes=1, record=str(log), clock="realtime", max_steps=40,
-                           port=free_port(), cell="rt")
+    config = SessionConfig(spec=CellSpec(task="button_press", max_steps=40), episodes=1, record=str(log), clock="realtime", port=free_port(), cell="rt")
     summary = run_session(config, progress=lambda _: None, on_running=running)
     assert summary["failure"] is None and summary["recorder"]["lost"] == 0
     messages = _messages(log)

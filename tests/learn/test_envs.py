@@ -6,14 +6,15 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import learn.envs  # noqa: F401  (registers the ids)
-from learn.control import OBS_DIM, RL_FLOOR, rl_goal_batch
-from learn.envs import ENV_IDS, EnvConfig, TwinCellEnv
+from learn.envs import ENV_IDS, EnvConfig, TwinCellEnv  # importing learn.envs registers the ids
 from learn.fast_env import FastVecEnv
 from learn.kinematic_cell import KinematicCell
+from planning.control import OBS_DIM, RL_FLOOR, rl_goal_batch
 from planning.scripted import PlannerObservation, ScriptState, resync, scripted_step
-from twin.tasks import TASKS, down_pose
+from planning.transforms import down_pose
+from twin.tasks import TASKS
 from twincell.errors import ConfigError, UnknownNameError
+from twincell.spec import CellSpec, PlannerParams
 
 
 def test_every_task_is_registered_and_follows_the_gymnasium_contract():
@@ -27,7 +28,7 @@ def test_every_task_is_registered_and_follows_the_gymnasium_contract():
 
 
 def test_adaptive_mode_asks_the_policy_only_within_d_t_and_counts_geometry_steps():
-    env = TwinCellEnv(EnvConfig(task="pick_place", d_t=0.29))
+    env = TwinCellEnv(EnvConfig(spec=CellSpec(task="pick_place"), planner=PlannerParams(d_t=0.29)))
     obs, info = env.reset(seed=0)
     if not info["done_before_rl"]:
         assert info["d_ro"] <= 0.29  # handed over exactly when D_ro ≤ D_T
@@ -48,14 +49,14 @@ def test_the_task_zone_lets_the_arm_reach_a_target_a_lingering_plate_keeps_withi
 
     policy = load_policy(shipped_policy("drawer_open"), "drawer_open")
     seed = eval_seeds(0, 1)[0]
-    paper = run_policy_episode(TwinCellEnv(EnvConfig(task="drawer_open", motion="2d", task_zone=0.0)), policy, seed)
-    zone = run_policy_episode(TwinCellEnv(EnvConfig(task="drawer_open", motion="2d")), policy, seed)
+    paper = run_policy_episode(TwinCellEnv(EnvConfig(spec=CellSpec(task="drawer_open", motion="2d"), planner=PlannerParams(task_zone=0.0))), policy, seed)
+    zone = run_policy_episode(TwinCellEnv(EnvConfig(spec=CellSpec(task="drawer_open", motion="2d"))), policy, seed)
     assert paper.overtime and not paper.collision
     assert zone.success and zone.steps < 500
 
 
 def test_pure_mode_acts_on_every_cell_step():
-    env = TwinCellEnv(EnvConfig(task="cube_push", mode="pure"))
+    env = TwinCellEnv(EnvConfig(spec=CellSpec(task="cube_push"), planner=PlannerParams(mode="pure")))
     _, info = env.reset(seed=1)
     assert info["cell_steps"] == 0
     for k in range(5):
@@ -66,7 +67,7 @@ def test_pure_mode_acts_on_every_cell_step():
 
 
 def test_collision_terminates_and_time_limit_truncates():
-    env = TwinCellEnv(EnvConfig(task="pick_place", mode="pure", max_steps=3))
+    env = TwinCellEnv(EnvConfig(spec=CellSpec(task="pick_place", max_steps=3), planner=PlannerParams(mode="pure")))
     env.reset(seed=2)
     results = [env.step(np.zeros(7)) for _ in range(3)]
     _, _, terminated, truncated, info = results[-1]
@@ -75,13 +76,13 @@ def test_collision_terminates_and_time_limit_truncates():
 
 def test_config_is_strict():
     with pytest.raises(UnknownNameError, match="adaptive, pure"):
-        EnvConfig(mode="hybrid")
+        EnvConfig(planner=PlannerParams(mode="hybrid"))
     with pytest.raises(ConfigError, match="unknown env config keys"):
         EnvConfig.from_dict({"task": "pick_place", "dt": 0.2})
     with pytest.raises(ConfigError, match="D_T"):
-        EnvConfig(d_t=-0.1)
+        EnvConfig(planner=PlannerParams(d_t=-0.1))
     with pytest.raises(ConfigError, match="task_zone"):
-        EnvConfig(task_zone=-0.1)
+        EnvConfig(planner=PlannerParams(task_zone=-0.1))
 
 
 def test_policy_avoidance_stays_out_of_the_fixtures():
@@ -134,7 +135,7 @@ def test_kinematic_cube_gone_past_its_goal_is_pushed_back_from_its_near_face():
 
 
 def test_fast_vec_env_counts_cell_steps_and_reports_outcomes():
-    env = FastVecEnv(EnvConfig(task="drawer_open"), num_envs=8, seed=0)
+    env = FastVecEnv(EnvConfig(spec=CellSpec(task="drawer_open")), num_envs=8, seed=0)
     obs = env.reset()
     assert obs.shape == (8, OBS_DIM)
     outcomes = []
@@ -146,7 +147,7 @@ def test_fast_vec_env_counts_cell_steps_and_reports_outcomes():
 
 
 def test_joint_motion_limits_speed_and_carries_a_long_move_through():
-    from learn.control import MAX_JOINT_STEP, JointMotion
+    from planning.control import MAX_JOINT_STEP, JointMotion
     from planning import kinematics, zu3
 
     q0 = zu3.HOME_Q.copy()
@@ -169,7 +170,7 @@ def test_joint_motion_limits_speed_and_carries_a_long_move_through():
 def test_sharded_env_splits_the_cells_over_processes():
     from learn.fast_env import ShardedVecEnv
 
-    env = ShardedVecEnv(EnvConfig(task="button_press"), num_envs=8, shards=2, seed=0)
+    env = ShardedVecEnv(EnvConfig(spec=CellSpec(task="button_press")), num_envs=8, shards=2, seed=0)
     try:
         obs = env.reset()
         assert obs.shape == (8, OBS_DIM)
@@ -178,3 +179,15 @@ def test_sharded_env_splits_the_cells_over_processes():
         assert not np.allclose(obs[:4], obs[4:])  # the two shards run different episodes
     finally:
         env.close()
+
+
+def test_the_env_config_keeps_the_flat_form_policy_files_carry():
+    """Shipped policies' headers hold this form: a change here would change their bytes."""
+    flat = EnvConfig().to_dict()
+    assert flat == {"task": "pick_place", "mode": "adaptive", "obstacle": "plate", "motion": "1d", "d_t": 0.29,
+                    "d_s": 0.037, "task_zone": 0.15, "distance_noise": 0.005, "max_steps": 1500,
+                    "reward": {"lambda1": 0.3, "lambda2": 0.3, "lambda3": 0.1, "lambda4": 1.0, "d_f": 0.18, "alpha": 1.0}}
+    assert EnvConfig.from_dict(flat) == EnvConfig()
+    assert EnvConfig().replace(d_f=0.2, task="cube_push").planner.d_f == 0.2
+    with pytest.raises(UnknownNameError, match="environment mode"):
+        EnvConfig(planner=PlannerParams(mode="geometry"))

@@ -11,11 +11,12 @@ from stable_baselines3 import PPO
 
 from learn.envs import EnvConfig, TwinCellEnv
 from learn.policy import PolicyError, load_policy, save_actor
+from twincell.spec import CellSpec
 
 
 @pytest.fixture(scope="module")
 def ppo_policy_file(tmp_path_factory):
-    env = TwinCellEnv(EnvConfig(task="button_press"))
+    env = TwinCellEnv(EnvConfig(spec=CellSpec(task="button_press")))
     model = PPO("MlpPolicy", env, n_steps=64, batch_size=32, seed=0, device="cpu")
     path = save_actor(model.policy, tmp_path_factory.mktemp("p") / "b.policy", {"task": "button_press"})
     return model, path

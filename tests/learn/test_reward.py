@@ -2,18 +2,21 @@
 
 import math
 
+import numpy as np
 import pytest
 
-from learn.reward import RewardConfig, StepEvents, obstacle_penalty, reward_terms
+from learn.reward import RewardConfig, obstacle_penalty, reward_terms
+from planning.stages import StepEvents, step_events
 from twincell.errors import ConfigError
 
-CFG = RewardConfig()  # λ = (0.3, 0.3, 0.1, 1), D_F = 0.18, α = 1
+CFG = RewardConfig()  # λ = (0.3, 0.3, 0.1, 1), α = 1
+D_F = 0.18
 
 
 def test_approach_term_is_lambda1_minus_d_gt_in_stages_1_and_2_only():
-    assert reward_terms(1, d_gt=0.10, d_gp=0.5, d_ro=1.0, events=StepEvents()).r_a == pytest.approx(0.2)
-    assert reward_terms(2, d_gt=0.35, d_gp=0.5, d_ro=1.0, events=StepEvents()).r_a == pytest.approx(-0.05)
-    assert reward_terms(3, d_gt=0.10, d_gp=0.5, d_ro=1.0, events=StepEvents()).r_a == 0.0
+    assert reward_terms(1, d_gt=0.10, d_gp=0.5, d_ro=1.0, events=StepEvents(), d_f=D_F).r_a == pytest.approx(0.2)
+    assert reward_terms(2, d_gt=0.35, d_gp=0.5, d_ro=1.0, events=StepEvents(), d_f=D_F).r_a == pytest.approx(-0.05)
+    assert reward_terms(3, d_gt=0.10, d_gp=0.5, d_ro=1.0, events=StepEvents(), d_f=D_F).r_a == 0.0
 
 
 def test_obstacle_term_has_two_bands_of_d_f():
@@ -27,23 +30,35 @@ def test_obstacle_term_has_two_bands_of_d_f():
 
 
 def test_executing_term_is_lambda2_plus_lambda3_times_lambda4_minus_d_gp():
-    t = reward_terms(3, d_gt=0.0, d_gp=0.25, d_ro=1.0, events=StepEvents())
+    t = reward_terms(3, d_gt=0.0, d_gp=0.25, d_ro=1.0, events=StepEvents(), d_f=D_F)
     assert t.r_e == pytest.approx(0.3 + 0.1 * (1.0 - 0.25))  # 0.375
-    assert reward_terms(2, d_gt=0.0, d_gp=0.25, d_ro=1.0, events=StepEvents()).r_e == 0.0
+    assert reward_terms(2, d_gt=0.0, d_gp=0.25, d_ro=1.0, events=StepEvents(), d_f=D_F).r_e == 0.0
 
 
 def test_phase_rewards_and_total_scaled_by_alpha():
     events = StepEvents(collided=True, arrived=True, manipulated=True, finished=True)
-    t = reward_terms(3, d_gt=0.0, d_gp=0.0, d_ro=0.06, events=events, config=RewardConfig(alpha=0.5))
+    t = reward_terms(3, d_gt=0.0, d_gp=0.0, d_ro=0.06, events=events, d_f=D_F, config=RewardConfig(alpha=0.5))
     assert (t.r_s0, t.r_s1, t.r_s2, t.r_s3) == (-1.0, 1.0, 5.0, 10.0)
     by_hand = 0.0 + (-4 / 3) + (0.3 + 0.1 * 1.0) + (-1 + 1 + 5 + 10)
     assert t.total == pytest.approx(0.5 * by_hand)
 
 
 def test_bad_parameters_are_refused():
-    with pytest.raises(ConfigError, match="d_f"):
-        RewardConfig(d_f=0.0)
+    with pytest.raises(ConfigError, match="lambda1"):
+        RewardConfig(lambda1=0.0)
     with pytest.raises(ConfigError, match="alpha"):
         RewardConfig(alpha="big")
     with pytest.raises(ConfigError, match="stage"):
-        reward_terms(4, 0.0, 0.0, 1.0, StepEvents())
+        reward_terms(4, 0.0, 0.0, 1.0, StepEvents(), D_F)
+
+
+def test_step_events_are_paid_on_the_step_they_happen():
+    e = step_events(1, 2, False)
+    assert (e.arrived, e.manipulated, e.collided, e.finished) == (True, False, False, False)
+    assert step_events(2, 3, True).manipulated and step_events(2, 3, True).finished
+    assert not step_events(2, 2, False, collided=True, collided_before=True).collided  # already collided
+    batch = step_events(np.array([1, 2, 3]), np.array([2, 3, 3]), np.array([False, False, True]),
+                        np.array([False, True, True]), np.array([False, False, True]))
+    np.testing.assert_array_equal(batch.arrived, [True, False, False])
+    np.testing.assert_array_equal(batch.manipulated, [False, True, False])
+    np.testing.assert_array_equal(batch.collided, [False, True, False])

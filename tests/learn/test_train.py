@@ -10,6 +10,7 @@ import torch
 
 from learn.envs import EnvConfig
 from learn.train import TrainConfig, train
+from twincell.spec import CellSpec
 
 
 def _weights(path) -> list[torch.Tensor]:
@@ -18,7 +19,7 @@ def _weights(path) -> list[torch.Tensor]:
 
 
 def test_same_seed_same_policy_and_the_run_folder_is_complete(tmp_path):
-    config = TrainConfig(env=EnvConfig(task="button_press"), steps=12_000, seed=5, n_envs=16)
+    config = TrainConfig(env=EnvConfig(spec=CellSpec(task="button_press")), steps=12_000, seed=5, n_envs=16)
     a = train(config, tmp_path / "a", progress=False)
     b = train(config, tmp_path / "b", progress=False)
     assert all(torch.equal(x, y) for x, y in zip(_weights(a["policy"]), _weights(b["policy"])))
@@ -26,7 +27,7 @@ def test_same_seed_same_policy_and_the_run_folder_is_complete(tmp_path):
     for name in ("learning_curve.csv", "learning_curve.png", "train.json"):
         assert (tmp_path / "a" / name).is_file()
     assert json.loads((tmp_path / "a" / "train.json").read_text())["env"]["task"] == "button_press"
-    c = train(TrainConfig(env=EnvConfig(task="button_press"), steps=12_000, seed=6, n_envs=16), tmp_path / "c",
+    c = train(TrainConfig(env=EnvConfig(spec=CellSpec(task="button_press")), steps=12_000, seed=6, n_envs=16), tmp_path / "c",
               progress=False)
     assert not all(torch.equal(x, y) for x, y in zip(_weights(a["policy"]), _weights(c["policy"])))
 
@@ -36,7 +37,7 @@ def test_sac_trains_and_its_policy_loads_squashed(tmp_path):
 
     from learn.policy import load_policy
 
-    summary = train(TrainConfig(env=EnvConfig(task="button_press"), algo="sac", steps=2_500, seed=0, n_envs=4,
+    summary = train(TrainConfig(env=EnvConfig(spec=CellSpec(task="button_press")), algo="sac", steps=2_500, seed=0, n_envs=4,
                                 checkpoint_every=1_000), tmp_path / "sac", progress=False)
     policy = load_policy(summary["policy"], "button_press")
     action = policy.act(np.zeros(24, dtype=np.float32))

@@ -3,7 +3,14 @@ import math
 import numpy as np
 import pytest
 
-from planning.adaptive import CLOSING_HORIZON, DroHistory, Mode, choose_mode, geometry_mask, switch_distance
+from planning.adaptive import CLOSING_HORIZON, DroHistory, Mode, drives_geometry, switch_distance
+from twincell.errors import ConfigError
+from twincell.spec import PlannerParams
+
+
+def choose_mode(d_ro, d_t, mode="adaptive", **where) -> Mode:
+    """The planner's choice (``planning.planner.AdaptivePlanner.mode``) for one cell."""
+    return Mode.GEOMETRY if bool(drives_geometry(mode, d_ro, switch_distance(d_t, **where))) else Mode.RL
 
 
 def test_switch_hands_over_to_rl_at_d_t():
@@ -13,9 +20,15 @@ def test_switch_hands_over_to_rl_at_d_t():
     assert choose_mode(math.inf, 0.29) is Mode.GEOMETRY  # no obstacle in the cell
 
 
+def test_the_pure_and_geometry_modes_ignore_d_ro():
+    assert choose_mode(0.01, 0.29, mode="geometry") is Mode.GEOMETRY
+    assert choose_mode(5.0, 0.29, mode="pure") is Mode.RL
+    np.testing.assert_array_equal(drives_geometry("geometry", np.array([0.0, 9.0]), 0.29), [True, True])
+
+
 def test_switch_distance_must_be_positive():
-    with pytest.raises(ValueError, match="D_T"):
-        choose_mode(0.1, 0.0)
+    with pytest.raises(ConfigError, match="D_T"):
+        PlannerParams(d_t=0.0)
 
 
 def test_the_task_zone_keeps_the_straight_line_near_the_manipulation_until_d_f():
@@ -34,15 +47,15 @@ def test_the_switch_distance_broadcasts_over_cells_and_never_exceeds_d_t():
                         d_f=0.18, task_zone=0.15)
     np.testing.assert_array_equal(d, [0.18, 0.29, 0.29, 0.18])
     assert switch_distance(0.12, 1, 0.05, d_f=0.18, task_zone=0.15) == 0.12  # D_F > D_T: D_T stays
-    np.testing.assert_array_equal(geometry_mask(np.array([0.2, 0.2]), 0.29, 1, np.array([0.1, 0.2]), d_f=0.18,
-                                                task_zone=0.15), [True, False])
+    d = switch_distance(0.29, 1, np.array([0.1, 0.2]), d_f=0.18, task_zone=0.15)
+    np.testing.assert_array_equal(drives_geometry("adaptive", np.array([0.2, 0.2]), d), [True, False])
 
 
 def test_a_negative_task_zone_or_safety_distance_is_refused():
-    with pytest.raises(ValueError, match="task_zone"):
-        choose_mode(0.1, 0.29, task_zone=-0.1)
-    with pytest.raises(ValueError, match="D_F"):
-        choose_mode(0.1, 0.29, d_f=0.0)
+    with pytest.raises(ConfigError, match="task_zone"):
+        PlannerParams(task_zone=-0.1)
+    with pytest.raises(ConfigError, match="D_F"):
+        PlannerParams(d_f=0.0)
 
 
 def test_an_obstacle_closing_in_widens_the_task_zone_switch_distance_up_to_d_t():

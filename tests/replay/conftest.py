@@ -8,6 +8,7 @@ import pytest
 from mcap.reader import make_reader
 
 from capture.session import SessionConfig, run_session
+from twincell.spec import CellSpec, PlannerParams
 
 
 @pytest.fixture
@@ -31,8 +32,7 @@ def session_log(tmp_path_factory) -> Path:
     """Two pick_place episodes of 160 steps: geometry and policy steps near the moving plate (the paper's
     switch, without the task zone, under which the first would end sooner)."""
     path = tmp_path_factory.mktemp("replay") / "pp.mcap"
-    run_session(SessionConfig(task="pick_place", episodes=2, record=str(path), ground_truth=True, max_steps=160,
-                              task_zone=0.0), progress=lambda _: None)
+    run_session(SessionConfig(spec=CellSpec(task="pick_place", max_steps=160), planner=PlannerParams(task_zone=0.0), episodes=2, record=str(path), ground_truth=True), progress=lambda _: None)
     return path
 
 
@@ -40,6 +40,5 @@ def session_log(tmp_path_factory) -> Path:
 def collision_log(tmp_path_factory) -> Path:
     """A switch distance of 2 cm: the straight-line planner runs the arm into the plate."""
     path = tmp_path_factory.mktemp("replay") / "collision.mcap"
-    run_session(SessionConfig(task="pick_place", episodes=1, record=str(path), ground_truth=True, max_steps=160,
-                              d_t=0.02), progress=lambda _: None)
+    run_session(SessionConfig(spec=CellSpec(task="pick_place", max_steps=160), planner=PlannerParams(d_t=0.02), episodes=1, record=str(path), ground_truth=True), progress=lambda _: None)
     return path

@@ -12,6 +12,7 @@ import pytest
 from replay import datasets
 from replay.datasets import GOLDEN, bless, catalog, filter_rows, load_manifest, show
 from twincell.cli import main
+from twincell.verbs.session import session_config_of
 from twincell.errors import ConfigError
 
 DATASETS = Path(__file__).resolve().parents[2] / "datasets"
@@ -51,8 +52,8 @@ def test_the_manifest_matches_the_files_and_its_commands_are_the_declared_ones()
         assert entry["regenerate"] == f"twincell datasets bless datasets --only {g.name}"
         assert path.stat().st_size < 5e6
         total += path.stat().st_size
-        config = datasets._session_config(g, Path("x.mcap"))  # the declared arguments still parse
-        assert config.episodes == 1 and config.max_steps <= 600
+        config = session_config_of([*g.args, "--record", "x.mcap"])  # the declared arguments still parse
+        assert config.episodes == 1 and config.spec.max_steps <= 600
     assert total < 20e6
 
 
@@ -124,7 +125,7 @@ def test_a_copy_that_differs_from_its_manifest_entry_is_marked(tmp_path):
 
 def test_bless_refuses_an_unknown_name(tmp_path):
     with pytest.raises(ConfigError, match="no golden episode"):
-        bless(tmp_path, only=["nope"])
+        bless(tmp_path, session_config_of, only=["nope"])
     assert not (tmp_path / "manifest.json").exists()
 
 
@@ -138,7 +139,7 @@ def test_bless_runs_the_declared_sessions_and_rewrites_the_manifest(tmp_path, mo
     (tmp_path / "manifest.json").write_text(json.dumps({"format": 1, "episodes": {
         "other": {"file": "other.mcap", "sha256": "stale"}, "gone": {"file": "gone.mcap"}}}))
     lines = []
-    result = bless(tmp_path, only=["tiny"], progress=lines.append)
+    result = bless(tmp_path, session_config_of, only=["tiny"], progress=lines.append)
     assert result["blessed"] == ["tiny"] and result["problems"] == {}
     assert lines[0].startswith("[1/1] tiny: twincell session --task button_press") and "overtime" in lines[-1]
     manifest = json.loads((tmp_path / "manifest.json").read_text())
@@ -158,7 +159,7 @@ def test_bless_keeps_the_old_log_when_the_new_one_no_longer_shows_its_outcome(tm
                             ("--task", "button_press", "--ground-truth", "--max-steps", "3"), "success")
     monkeypatch.setattr(datasets, "GOLDEN", (wrong,))
     (tmp_path / "tiny.mcap").write_bytes(b"the blessed log")
-    result = bless(tmp_path, progress=lambda _: None)
+    result = bless(tmp_path, session_config_of, progress=lambda _: None)
     assert result["blessed"] == [] and "expected outcome success, got overtime" in result["problems"]["tiny"]
     assert (tmp_path / "tiny.mcap").read_bytes() == b"the blessed log"
     assert not list(tmp_path.glob(".*.mcap"))

@@ -89,7 +89,7 @@ def test_a_tampered_command_is_found_where_the_plant_executed_it(session_log, tm
 def test_a_changed_policy_name_is_refused_in_one_line(session_log, capsys):
     assert main(["verify", str(session_log), "--set", "D_X=1"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "D_T, D_S" in err
+    assert err.count("\n") == 0 and "D_T, D_F, D_S" in err
 
 
 def test_missing_inputs_and_a_truncated_log_are_reported_not_raised(session_log, tmp_path, capsys):

@@ -116,11 +116,9 @@ def write_log(path: Path) -> int:
 
 
 def _parser() -> argparse.ArgumentParser:
-    from replay.cli import add_replay_parsers
+    from twincell.cli import build_parser
 
-    parser = argparse.ArgumentParser(prog="twincell")
-    add_replay_parsers(parser.add_subparsers(dest="verb"))
-    return parser
+    return build_parser()
 
 
 def _view(argv: list[str], capsys) -> tuple[int, str, str]:

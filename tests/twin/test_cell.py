@@ -11,7 +11,8 @@ import sapien
 
 from planning import kinematics, zu3
 from planning.transforms import rotvec_to_matrix
-from twin import Cell, CellConfig, Stage
+from planning.stages import Stage
+from twin.cell import Cell, CellConfig
 from twin.distance import box_box_distance
 from twin.obstacle import OBSTACLE_SHAPES, sample_motion
 from twin.tasks import TASKS
@@ -167,7 +168,7 @@ def test_step_rejects_bad_commands():
 _TRAJECTORY_SCRIPT = """
 import hashlib, json, sys
 import numpy as np
-from twin import Cell, CellConfig
+from twin.cell import Cell, CellConfig
 from learn.episodes import planner_observation
 from planning.scripted import ScriptState, scripted_step
 from planning.kinematics import ik_tcp_nearest

@@ -8,7 +8,7 @@ import pytest
 import sapien
 
 from learn.episodes import run_scripted_episode
-from twin import Cell, CellConfig
+from twin.cell import Cell, CellConfig
 from twin.foreign import add_foreign_object
 from twin.tasks import TASKS
 

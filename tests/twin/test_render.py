@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from twin import Cell, CellConfig
+from twin.cell import Cell, CellConfig
 
 pytestmark = pytest.mark.render
 
@@ -83,7 +83,7 @@ def test_the_cells_shaders_give_the_pictures_of_sapiens_default_ones(frame_and_s
 
 def test_physics_only_needs_no_vulkan_and_rendering_says_what_to_install():
     code = (
-        "from twin import Cell, CellConfig\n"
+        "from twin.cell import Cell, CellConfig\n"
         "from twincell.errors import RenderingUnavailable\n"
         "c = Cell(CellConfig()); s = c.reset(0); s = c.step(s.qpos, True); print('physics ok')\n"
         "try:\n    Cell(CellConfig(render=True))\n"

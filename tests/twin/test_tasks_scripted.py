@@ -8,7 +8,8 @@ import pytest
 from learn.episodes import planner_observation, run_scripted_episode, summarize
 from planning.kinematics import ik_tcp_nearest
 from planning.scripted import ScriptState, scripted_step
-from twin import Cell, CellConfig, Stage
+from planning.stages import Stage
+from twin.cell import Cell, CellConfig
 from twin.tasks import TASKS
 
 EPISODES = 100

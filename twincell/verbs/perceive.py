@@ -1,4 +1,4 @@
-"""The ``twincell perceive`` verb: measure perception against the twin's ground truth.
+"""``twincell perceive``: measure perception against the twin's ground truth.
 
     twincell perceive --task pick_place --obstacle plate --motion 1d --frames 60 --seed 0 --json
     twincell perceive --task all --motion 3d --frames 60 --seed 1000 --refine gauss-newton --json
@@ -9,38 +9,23 @@ from __future__ import annotations
 import argparse
 import json
 
-__all__ = ["add_perceive_parser", "cmd_perceive"]
+from twin.foreign import FOREIGN_KINDS
+from twincell.spec import TASK_NAMES
+from twincell.verbs.options import add_cell_options, add_task_option
+from twincell.verbs.options import non_negative as _non_negative
+from twincell.verbs.options import positive as _positive
 
-TASK_NAMES = ("pick_place", "drawer_open", "light_switch", "button_press", "cube_push")
-OBSTACLE_NAMES = ("plate", "plate-large", "bar")
-MOTION_NAMES = ("1d", "2d", "3d")
-
-
-def _positive(value: str) -> int:
-    n = int(value)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
-    return n
+HELP = "render a moving scene, run perception, report errors against ground truth"
 
 
-def _non_negative(value: str) -> int:
-    n = int(value)
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {n}")
-    return n
-
-
-def add_perceive_parser(subparsers) -> argparse.ArgumentParser:
-    """Register ``perceive`` on an argparse sub-parser collection; its handler is ``args.func``."""
-    p = subparsers.add_parser("perceive", help="render a moving scene, run perception, report errors against ground truth")
-    p.add_argument("--task", choices=(*TASK_NAMES, "all"), required=True)
-    p.add_argument("--obstacle", choices=OBSTACLE_NAMES, default="plate", help="obstacle shape (default: plate)")
-    p.add_argument("--no-obstacle", action="store_true", help="take the obstacle out of the cell")
-    p.add_argument("--motion", choices=MOTION_NAMES, default="1d", help="obstacle motion (default: 1d)")
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("perceive", help=HELP)
+    add_task_option(p, allow_all=True)
+    add_cell_options(p, seed=False, no_obstacle=True)
     p.add_argument("--frames", type=_positive, default=30, help="frames to render and perceive per task (default 30)")
     p.add_argument("--seed", type=_non_negative, default=0, help="seed of the first placement (default 0)")
     p.add_argument("--frames-per-seed", type=_positive, default=10, help="frames before the next placement (default 10)")
-    p.add_argument("--foreign", choices=("sphere", "box", "red-sphere", "red-box"), default=None,
+    p.add_argument("--foreign", choices=tuple(FOREIGN_KINDS), default=None,
                    help="add an object no model knows, to measure unknown-object recall")
     p.add_argument("--no-noise", action="store_true", help="perceive the renderer's exact depth")
     p.add_argument("--refine", choices=("icp", "gauss-newton"), default="icp",
@@ -49,11 +34,10 @@ def add_perceive_parser(subparsers) -> argparse.ArgumentParser:
                    help="track objects from frame to frame as the perception node does, with the global search "
                         "every N-th frame (default N 12; without the option each frame is perceived on its own)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=cmd_perceive)
     return p
 
 
-def cmd_perceive(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     from capture.perception.core import PerceptionConfig
     from capture.perception.evaluate import EvalConfig, evaluate
 

@@ -1,22 +1,26 @@
-"""The adaptive controller's pure pieces, shared by the training environment, evaluation and the live
-planner node: the observation of Eq. 5, the RL action of Eq. 6 turned into a TCP goal, the geometry
+"""The adaptive controller's pure pieces, shared by the training environments, evaluation and the
+planner core: the observation of Eq. 5, the RL action of Eq. 6 turned into a TCP goal, the geometry
 planner's command, and the TCP goal turned into joint targets by the closed-form IK.
+
+They read a ``CellView``: the few numbers the planner sees of a cell, whichever cell it is (the SAPIEN
+twin's ``CellState``, the planner core's view of a twin-state message), so that none of them needs the
+twin or SAPIEN.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
 from planning import zu3
 from planning.kinematics import ik_tcp_nearest
 from planning.scripted import PlannerObservation, ScriptState, resync, scripted_step
-from planning.transforms import apply_delta, matrix_to_rotvec
-from twin.cell import CellState
-from twin.tasks import down_pose
+from planning.stages import Stage
+from planning.transforms import apply_delta, down_pose, matrix_to_rotvec
 
-__all__ = ["OBS_DIM", "ACT_DIM", "WORKSPACE_LOW", "WORKSPACE_HIGH", "observation", "observation_batch", "rl_goal",
+__all__ = ["CellView", "View", "OBS_DIM", "ACT_DIM", "WORKSPACE_LOW", "WORKSPACE_HIGH", "observation", "observation_batch", "rl_goal",
            "rl_goal_batch", "GeometryController", "JointMotion", "limit_joint_step", "MAX_JOINT_STEP"]
 
 OBS_DIM = 24  # Eq. 5: P_g (6), P_t (6), P_o (6), P_p (3), D_ro, D_gt, D_gp
@@ -37,6 +41,33 @@ _CENTRE = np.array([0.35, 0.0, 0.15])
 _SCALE = 0.3  # metres to about unit range
 _DOWN = down_pose(np.zeros(3))[:3, :3]
 _NO_OBSTACLE = np.array([0.35, 0.0, 1.0])  # where an absent obstacle 'is': far above the cell
+
+
+class CellView(Protocol):
+    """What the planner reads of a cell after a control step (poses 4x4, world frame; distances in m)."""
+
+    tcp_pose: np.ndarray
+    grasp_pose: np.ndarray            # where the TCP must meet the target (P_t)
+    obstacle_pose: np.ndarray | None  # None: no obstacle in the cell
+    goal_position: np.ndarray         # the placing area of D_gp
+    d_ro: float
+    d_gt: float
+    d_gp: float
+    stage: int
+
+
+@dataclass(frozen=True)
+class View:
+    """A ``CellView`` built from numbers that came from elsewhere (a twin-state message)."""
+
+    tcp_pose: np.ndarray
+    grasp_pose: np.ndarray
+    obstacle_pose: np.ndarray | None
+    goal_position: np.ndarray
+    d_ro: float
+    d_gt: float
+    d_gp: float
+    stage: int
 
 
 def _pose6(pose: np.ndarray, down: bool = True) -> np.ndarray:
@@ -61,7 +92,7 @@ def observation_batch(tcp_pose: np.ndarray, target_pose: np.ndarray, obstacle_po
                            distances], axis=-1).astype(np.float32)
 
 
-def observation(state: CellState) -> np.ndarray:
+def observation(state: CellView) -> np.ndarray:
     """Eq. 5 for one cell state (see ``observation_batch``). P_t is the target's grasp pose: where and
     how the gripper must meet the target (a cube's yaw, a handle's position), the same for every task."""
     obstacle = None if state.obstacle_pose is None else state.obstacle_pose[None]
@@ -88,9 +119,9 @@ def rl_goal_batch(tcp_pose: np.ndarray, action: np.ndarray, d_s: float, holding:
     return goal, (a[..., 6] > 0.0) & ~np.asarray(holding)
 
 
-def rl_goal(state: CellState, action: np.ndarray, d_s: float, grasp_task: bool) -> tuple[np.ndarray, bool]:
+def rl_goal(state: CellView, action: np.ndarray, d_s: float, grasp_task: bool) -> tuple[np.ndarray, bool]:
     """``rl_goal_batch`` for one cell state."""
-    holding = np.array([grasp_task and state.stage == 3])
+    holding = np.array([grasp_task and state.stage == Stage.EXECUTING])
     goal, gripper_open = rl_goal_batch(state.tcp_pose[None], np.asarray(action)[None], d_s, holding,
                                        np.array([state.d_gt]))
     return goal[0], bool(gripper_open[0])
@@ -105,7 +136,7 @@ class GeometryController:
     d_s: float
     script: ScriptState = ScriptState()
 
-    def command(self, state: CellState) -> tuple[np.ndarray, bool, str]:
+    def command(self, state: CellView) -> tuple[np.ndarray, bool, str]:
         return self.command_from(state.tcp_pose, state.grasp_pose, state.goal_position, state.stage)
 
     def command_from(self, tcp_pose: np.ndarray, grasp_pose: np.ndarray, goal_position: np.ndarray,
@@ -120,7 +151,7 @@ class GeometryController:
 # The most a joint may move in one 50 ms control step: its rated speed. Where the nearest IK solution
 # needs more (another branch: a wrist or elbow flip), the arm gets there over several steps instead of
 # swinging in one, as a speed-limited controller would.
-MAX_JOINT_STEP = zu3.VELOCITY / 20.0
+MAX_JOINT_STEP = zu3.VELOCITY / zu3.CONTROL_HZ
 
 
 def limit_joint_step(q_new: np.ndarray, q_current: np.ndarray) -> np.ndarray:

@@ -1,28 +1,23 @@
-"""``twincell session`` and ``twincell demo``: run a live cell session and record it."""
+"""``twincell session``: run a live cell session on Zenoh and record it.
+
+    twincell session --task pick_place --episodes 2 --record run.mcap
+    twincell session --task button_press --mode geometry --ground-truth --json
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
-from planning.adaptive import TASK_ZONE
+from twin.foreign import FOREIGN_KINDS
+from twincell.verbs.options import add_cell_options, add_planner_options, add_task_option, cell_spec, planner_params
+from twincell.verbs.options import positive as _positive
 
-__all__ = ["add_session_parsers", "session_config"]
-
-
-def _positive(value: str) -> int:
-    n = int(value)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
-    return n
+HELP = "run a live cell session on Zenoh (plant, perception, twin, planner, recorder)"
 
 
 def _foreign_kind(value: str) -> str:
-    """A kind of ``twin.foreign.FOREIGN_KINDS``, looked up only when given (the twin package loads SAPIEN,
-    which would slow every ``twincell`` call)."""
-    from twin.foreign import FOREIGN_KINDS
-
+    """A kind of ``twin.foreign.FOREIGN_KINDS``."""
     if value not in FOREIGN_KINDS:
         raise argparse.ArgumentTypeError(f"unknown foreign object {value!r}; kinds: {', '.join(FOREIGN_KINDS)}")
     return value
@@ -38,24 +33,16 @@ def _steps(value: str) -> tuple[int, int]:
     return a, b
 
 
-def add_session_parsers(sub) -> None:
-    from twincell.cli import MOTION_NAMES, OBSTACLE_NAMES, TASK_NAMES, _choice
-
-    p = sub.add_parser("session", help="run a live cell session on Zenoh (plant, perception, twin, planner, recorder)")
-    p.add_argument("--task", type=_choice("task", TASK_NAMES), required=True)
-    p.add_argument("--obstacle", type=_choice("obstacle", OBSTACLE_NAMES), default="plate")
-    p.add_argument("--motion", type=_choice("motion", MOTION_NAMES), default="1d")
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("session", help=HELP)
+    add_task_option(p)
+    add_cell_options(p, seed=False, max_steps=True)
     p.add_argument("--episodes", type=_positive, default=1)
     p.add_argument("--seed", type=int, default=0, help="episode i runs on evaluation seed i of this seed")
     p.add_argument("--record", default="session.mcap", help="MCAP log to write (default session.mcap)")
     p.add_argument("--ground-truth", action="store_true",
                    help="feed the twin from the plant's true poses instead of perception")
-    p.add_argument("--planner", choices=("adaptive", "pure", "geometry"), default="adaptive")
-    p.add_argument("--d-t", type=float, default=0.29, help="switch distance D_T, m")
-    p.add_argument("--d-s", type=float, default=0.037, help="step size D_S")
-    p.add_argument("--task-zone", type=float, default=TASK_ZONE, metavar="M",
-                   help=f"within M of the stage's grasp or goal, the switch distance is D_F (more for an obstacle "
-                        f"closing in) instead of D_T (default {TASK_ZONE}; 0: the paper's switch on D_T alone)")
+    add_planner_options(p)
     p.add_argument("--policy", help="policy file (default: the shipped policy of the task)")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep: the plant waits for each command (default); realtime: 20 Hz, late commands hold")
@@ -76,20 +63,13 @@ def add_session_parsers(sub) -> None:
     p.add_argument("--width", type=_positive, default=640, help="camera image width, pixels (default 640)")
     p.add_argument("--height", type=_positive, default=480, help="camera image height, pixels (default 480)")
     p.add_argument("--camera-hz", type=float, default=12.0, help="camera frame rate, at most 20 (default 12)")
-    p.add_argument("--max-steps", type=_positive, default=1500, help="episode limit, control steps (default 1500)")
     p.add_argument("--foreign", type=_foreign_kind,
                    help="put an object no model knows into the workspace (perception halts the arm): a kind of "
                         "twin.foreign.FOREIGN_KINDS, e.g. sphere")
     p.add_argument("--foreign-steps", type=_steps, metavar="A:B",
                    help="with --foreign: it is there from control step A until step B (default 20:60)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    p.set_defaults(func=cmd_session)
-
-    p = sub.add_parser("demo", help="the main job: a recorded Pick and Place session with the moving obstacle")
-    p.add_argument("--episodes", type=_positive, default=2)
-    p.add_argument("--record", default=None, help="log path (default twincell-demo-<time>.mcap here)")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_demo)
+    return p
 
 
 def session_config(args: argparse.Namespace):
@@ -101,22 +81,26 @@ def session_config(args: argparse.Namespace):
     if args.foreign_steps and not args.foreign:
         raise ConfigError("--foreign-steps A:B says when the foreign object is there: it needs --foreign KIND")
     foreign_steps = args.foreign_steps or ((20, 60) if args.foreign else (0, 0))
-    return SessionConfig(task=args.task, obstacle=args.obstacle, motion=args.motion, episodes=args.episodes,
+    return SessionConfig(spec=cell_spec(args), planner=planner_params(args), episodes=args.episodes,
                          seed=args.seed, record=args.record, ground_truth=args.ground_truth, cell=args.cell,
-                         connect=tuple(args.connect), port=args.port, planner_mode=args.planner, d_t=args.d_t, d_s=args.d_s,
-                         task_zone=args.task_zone,
-                         policy=args.policy, clock=args.clock, realtime_priority=args.realtime_priority,
+                         connect=tuple(args.connect), port=args.port, policy=args.policy, clock=args.clock, realtime_priority=args.realtime_priority,
                          cpu_latency_us=args.cpu_latency_us, split_size_mb=args.split_size,
                          split_duration_s=args.split_duration, record_images=not args.skip_images,
-                         width=args.width, height=args.height, camera_hz=args.camera_hz, max_steps=args.max_steps,
+                         width=args.width, height=args.height, camera_hz=args.camera_hz,
                          foreign=args.foreign, foreign_steps=foreign_steps)
+
+
+def session_config_of(argv: list[str]):
+    """The SessionConfig of a ``twincell session`` command line (its arguments after the verb)."""
+    sub = argparse.ArgumentParser(prog="twincell").add_subparsers()
+    return session_config(add_parser(sub).parse_args(argv))
 
 
 def _exit_code(summary: dict) -> int:
     return 1 if summary["failure"] else 130 if summary["interrupted"] else 0
 
 
-def _report(summary: dict, as_json: bool) -> int:
+def report(summary: dict, as_json: bool) -> int:
     if as_json:
         print(json.dumps(summary))
         return _exit_code(summary)
@@ -133,7 +117,7 @@ def _report(summary: dict, as_json: bool) -> int:
     return _exit_code(summary)
 
 
-def _catch_ctrl_c() -> None:
+def catch_ctrl_c() -> None:
     """Ctrl-C raises KeyboardInterrupt even when this process was started with SIGINT ignored (as a
     non-interactive shell starts background jobs): the session must always be able to stop cleanly."""
     import signal
@@ -141,20 +125,8 @@ def _catch_ctrl_c() -> None:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
-def cmd_session(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     from capture.session import run_session
 
-    _catch_ctrl_c()
-
-    return _report(run_session(session_config(args), progress=(lambda line: None) if args.json else print), args.json)
-
-
-def cmd_demo(args: argparse.Namespace) -> int:
-    import time
-
-    from capture.session import SessionConfig, run_session
-
-    _catch_ctrl_c()
-    record = args.record or str(Path.cwd() / time.strftime("twincell-demo-%Y%m%d-%H%M%S.mcap"))
-    config = SessionConfig(task="pick_place", obstacle="plate", motion="1d", episodes=args.episodes, record=record)
-    return _report(run_session(config, progress=(lambda line: None) if args.json else print), args.json)
+    catch_ctrl_c()
+    return report(run_session(session_config(args), progress=(lambda line: None) if args.json else print), args.json)

@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
-TASK_NAMES = ("pick_place", "drawer_open", "light_switch", "button_press", "cube_push")
+from twincell.spec import TASK_NAMES
+from twincell.verbs.options import add_cell_options, positive
+
+HELP = "tune D_T, D_F, D_S by Bayesian optimisation (GP + log-EI)"
 
 
 def _config(args: argparse.Namespace):
@@ -111,9 +113,8 @@ def _finish(args: argparse.Namespace, summary: dict) -> None:
         _print_summary(summary)
 
 
-def add_tune_parser(sub: argparse._SubParsersAction) -> None:
-    """Register the ``tune`` verb."""
-    p = sub.add_parser("tune", help="tune D_T, D_F, D_S by Bayesian optimisation (GP + log-EI)",
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("tune", help=HELP,
                        description=__doc__.split("\n")[0], epilog=__doc__.split("Examples::")[1],
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=["all"], metavar="TASK",
@@ -124,15 +125,14 @@ def add_tune_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--short-steps", type=int, default=None,
                    help="multi-fidelity: train every trial this long first; only promising ones go on")
     p.add_argument("--eta", type=int, default=3, help="successive halving: promote the best 1/eta (default 3)")
-    p.add_argument("--episodes", type=int, default=200, help="evaluation episodes per task (default 200)")
+    p.add_argument("--episodes", type=positive, default=200, help="evaluation episodes per task (default 200)")
     p.add_argument("--seed", type=int, default=0, help="study seed: initial design, proposals, training seeds")
     p.add_argument("--storage", default="runs/tune.journal", help="the study's journal file (resumed if it exists)")
     p.add_argument("--range", action="append", metavar="NAME=LOW:HIGH",
                    help="override a search range, e.g. D_T=0.1:0.4 (repeatable)")
     p.add_argument("--weights", nargs=3, metavar=("W_SUCCESS", "W_OVERTIME", "W_COLLIDE"),
                    help="ω of Y_BO (default -1 0.5 5)")
-    p.add_argument("--obstacle", choices=("plate", "plate-large", "bar"), default="plate")
-    p.add_argument("--motion", choices=("1d", "2d", "3d"), default="1d")
+    add_cell_options(p, seed=False)
     p.add_argument("--ray", metavar="ADDRESS", help="run trials in parallel on the Ray cluster at ADDRESS")
     p.add_argument("--cpus-per-trial", type=float, default=1, help="CPUs each Ray trial declares (default 1)")
     p.add_argument("--replay", metavar="STUDY", help="re-run one logged iteration of STUDY (with --trial)")
@@ -140,10 +140,4 @@ def add_tune_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--show", metavar="STUDY", help="print a stored study (and --report it) without running")
     p.add_argument("--report", metavar="DIR", help="write the Fig. 8 plots and summary.md here")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=run)
-
-
-if __name__ == "__main__":  # pragma: no cover - `twincell tune` is the entry point
-    from twincell.cli import main
-
-    sys.exit(main(["tune", *sys.argv[1:]]))
+    return p

@@ -1,11 +1,8 @@
-"""The ``record`` and ``recover`` verbs.
-
-Examples::
+"""``twincell record``: record a running cell's bus to MCAP until Ctrl-C.
 
     twincell record -o run.mcap --cell cell0 --connect tcp/127.0.0.1:7447        # until Ctrl-C
     twincell record -o run.mcap --topics 'camera/**' robot/state --split-size 512 --json
     twincell record -o run.mcap --split-duration 60                               # run_000.mcap, run_001.mcap, …
-    twincell recover broken.mcap -o fixed.mcap --json
 """
 
 from __future__ import annotations
@@ -14,10 +11,10 @@ import argparse
 import json
 import sys
 
-__all__ = ["add_record_parsers", "cmd_record", "cmd_recover"]
+HELP = "record a running cell's bus to MCAP until Ctrl-C"
 
 
-def cmd_record(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     from capture.bus import BusConfig
     from capture.recorder import RecorderConfig, record
     from twincell.errors import ConfigError
@@ -45,25 +42,8 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_recover(args: argparse.Namespace) -> int:
-    from capture.logfile import recover
-
-    report = recover(args.broken, args.output)
-    if args.json:
-        print(json.dumps(report.to_dict()))
-        return 0
-    where = "no damage found" if report.damage_offset is None else f"damage begins at byte {report.damage_offset}"
-    print(f"{report.source}: {where}; recovered {report.messages} messages from {report.chunks} chunks "
-          f"({report.damaged_chunks} damaged chunks dropped, {report.orphan_messages} messages without a channel)")
-    for line in report.damage:
-        print(f"  {line}")
-    print(f"wrote {report.output}")
-    return 0
-
-
-def add_record_parsers(sub: argparse._SubParsersAction) -> None:
-    """Register ``record`` and ``recover`` on the twincell command's subparsers."""
-    p = sub.add_parser("record", help="record a running cell's bus to MCAP until Ctrl-C")
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("record", help=HELP)
     p.add_argument("-o", "--output", required=True, help="log path (split: out_000.mcap, out_001.mcap, …)")
     p.add_argument("--cell", default="cell0", help="cell name: records twincell/<cell>/… (default cell0)")
     p.add_argument("--connect", action="append", help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
@@ -73,10 +53,4 @@ def add_record_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split-size", type=float, metavar="MB", help="start a new file after this many MB")
     p.add_argument("--split-duration", type=float, metavar="S", help="start a new file after this many seconds")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=cmd_record)
-
-    p = sub.add_parser("recover", help="rebuild a damaged or truncated log from its complete chunks")
-    p.add_argument("broken", help="the damaged log")
-    p.add_argument("-o", "--output", required=True, help="where to write the rebuilt log")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=cmd_recover)
+    return p
