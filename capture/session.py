@@ -25,15 +25,13 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 from capture.bus import Bus, BusConfig, free_port
-from capture.messages import EpisodeEvent, EpisodeOutcome, LOG_FORMAT_VERSION
+from capture.messages import LOG_FORMAT_VERSION, OUTCOME_NAMES, EpisodeEvent
 from capture.nodes.base import SessionSettings
 from twincell.errors import ConfigError, TwincellError
 from twincell.spec import CellSpec, PlannerParams
 
-__all__ = ["SessionConfig", "run_session", "OUTCOME_NAMES", "session_metadata"]
+__all__ = ["SessionConfig", "run_session", "session_metadata"]
 
-OUTCOME_NAMES = {EpisodeOutcome.EPISODE_OUTCOME_SUCCESS: "success", EpisodeOutcome.EPISODE_OUTCOME_COLLISION: "collision",
-                 EpisodeOutcome.EPISODE_OUTCOME_OVERTIME: "overtime", EpisodeOutcome.EPISODE_OUTCOME_ABORTED: "aborted"}
 _PACKAGES = ("twincell", "numpy", "sapien", "torch", "stable-baselines3", "gymnasium", "eclipse-zenoh", "mcap",
              "protobuf", "foxglove-schemas-protobuf", "opencv-python", "open3d")
 

@@ -18,6 +18,7 @@ from learn.reward import reward_terms
 from planning.adaptive import DroHistory, drives_geometry, switch_distance
 from planning.control import ACT_DIM, OBS_DIM, GeometryController, observation_batch, rl_goal_batch
 from planning.stages import Stage, step_events
+from twincell.errors import ConfigError
 
 __all__ = ["FastVecEnv", "ShardedVecEnv"]
 
@@ -184,7 +185,8 @@ class ShardedVecEnv(_WholeVecEnv):
         import multiprocessing as mp
 
         if num_envs % shards:
-            raise ValueError(f"num_envs ({num_envs}) must be a multiple of shards ({shards})")
+            raise ConfigError(f"--n-envs ({num_envs}) must be a multiple of --shards ({shards}), e.g. --n-envs "
+                              f"{max(shards, num_envs // shards * shards)}")
         self.config, self.render_mode, self._per = config, None, num_envs // shards
         ctx = mp.get_context("forkserver")
         self._remotes, self._procs = [], []

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from capture.logfile import LogReader
 from capture.messages import EpisodeEvent
-from capture.session import OUTCOME_NAMES
+from capture.messages import OUTCOME_NAMES
 
 __all__ = ["log_info"]
 

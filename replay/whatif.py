@@ -11,10 +11,15 @@ from __future__ import annotations
 import hashlib
 import json
 
-from capture.session import OUTCOME_NAMES
+from capture.messages import OUTCOME_NAMES
 from replay.logged import LoggedSession
+from twincell.errors import TwincellError
 
-__all__ = ["whatif"]
+__all__ = ["WorldMismatch", "whatif"]
+
+
+class WorldMismatch(TwincellError):
+    """The world this twincell builds from a logged episode's seed is not the one the log recorded."""
 
 
 def whatif(path: str, changes: dict, progress: bool = False) -> dict:
@@ -43,7 +48,7 @@ def whatif(path: str, changes: dict, progress: bool = False) -> dict:
 
         run = loop.run(episode, int(start.seed), last=episode == episodes[-1], on_output=seen)
         if worlds and json.loads(worlds[0]) != json.loads(start.world_json or "{}"):
-            raise RuntimeError(f"episode {episode}: the re-built world differs from the logged one; this twincell "
+            raise WorldMismatch(f"episode {episode}: the re-built world differs from the logged one; this twincell "
                                f"lays cells out differently from the one that recorded {path}")
         rows.append({
             "episode": episode, "seed": int(start.seed),

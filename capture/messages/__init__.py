@@ -29,7 +29,11 @@ __all__ = ["LOG_FORMAT_VERSION", "KEY_ROOT", "TOPICS", "topic_key", "split_key",
            "Header", "InputRef", "Matrix4", "RobotState", "RobotCommand", "TwinState", "PlannerDecision",
            "PlannerMode", "Detections", "Detection", "UnknownObject", "EpisodeEvent", "EpisodeOutcome",
            "SafetyEvent", "NodeStats", "TopicCount", "RawImage", "CameraCalibration", "FrameTransforms",
-           "PosesInFrame", "SceneUpdate", "Message"]
+           "PosesInFrame", "SceneUpdate", "Message", "OUTCOME_NAMES"]
+
+# How the log, the CLI and reports name an episode's outcome.
+OUTCOME_NAMES = {EpisodeOutcome.EPISODE_OUTCOME_SUCCESS: "success", EpisodeOutcome.EPISODE_OUTCOME_COLLISION: "collision",
+                 EpisodeOutcome.EPISODE_OUTCOME_OVERTIME: "overtime", EpisodeOutcome.EPISODE_OUTCOME_ABORTED: "aborted"}
 
 # Version of the log layout (topics, schemas, metadata names). Written into every log's first record;
 # readers refuse a log whose major version they do not know.
