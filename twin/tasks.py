@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import sapien
 
-from planning.stages import GRASP_TASKS, TASK_NAMES
+from planning.stages import TASK_NAMES
 from planning.transforms import down_pose
 from twin.build import Materials, add_box, add_cylinder, matrix_pose, pose_matrix
 from twincell.errors import UnknownNameError
@@ -456,11 +456,9 @@ class CubePush(TaskFixture):
 TASKS: dict[str, type[TaskFixture]] = {
     cls.name: cls for cls in (PickPlace, DrawerOpen, LightSwitch, ButtonPress, CubePush)
 }
-# The fixtures are the stage machine's tasks (planning.stages), in its order, grabbing where it grabs.
-assert tuple(TASKS) == TASK_NAMES and all(cls.grasp == (name in GRASP_TASKS) for name, cls in TASKS.items())
 
 
 def make_task(name: str, scene: sapien.Scene, materials: Materials, visual: bool) -> TaskFixture:
     if name not in TASKS:
-        raise UnknownNameError("task", name, TASKS)
+        raise UnknownNameError("task", name, TASK_NAMES)
     return TASKS[name](scene, materials, visual)

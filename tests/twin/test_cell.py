@@ -220,3 +220,12 @@ def test_urdf_is_well_formed_and_matches_the_facts(tmp_path):
         assert float(j.find("limit").get("lower")) == spec.lower
     stroke = sum(float(joints[n].find("limit").get("upper")) for n in ("finger_left_joint", "finger_right_joint"))
     assert stroke == pytest.approx(zu3.GRIPPER_STROKE)
+
+
+def test_the_fixtures_are_the_stage_machines_tasks():
+    """twin.tasks builds, planning.stages names: the same tasks in the same order, grabbing where it grabs."""
+    from planning.stages import GRASP_TASKS, TASK_NAMES
+    from twin.tasks import TASKS
+
+    assert tuple(TASKS) == TASK_NAMES
+    assert {name for name, cls in TASKS.items() if cls.grasp} == set(GRASP_TASKS)
