@@ -21,11 +21,12 @@ from planning import zu3
 from planning.spline import interpolate_step
 from twin import distance
 from twin.build import Materials, add_box, hull_boxes, matrix_pose, pose_matrix
-from twin.obstacle import MOTIONS, OBSTACLE_SHAPES, ObstacleMotion, obstacle_half_extents, sample_motion
+from twin.obstacle import ObstacleMotion, obstacle_half_extents, sample_motion
 from twin.robot import FINGER_JOINTS, part_boxes, robot_urdf
 from planning.stages import Stage, next_stage
-from twin.tasks import TASKS, TaskFixture, make_task
-from twincell.errors import ConfigError, RenderingUnavailable, UnknownNameError, check_keys
+from twin.tasks import TaskFixture, make_task
+from twincell.errors import ConfigError, RenderingUnavailable, check_keys
+from twincell.spec import CellSpec
 
 __all__ = ["CellConfig", "CellState", "Cell", "Frame", "CAMERA_EYE", "CAMERA_TARGET", "camera_pose",
            "ensure_vulkan_icd"]
@@ -66,16 +67,10 @@ class CellConfig:
     height: int = 480
 
     def __post_init__(self) -> None:
-        if self.task not in TASKS:
-            raise UnknownNameError("task", self.task, TASKS)
-        if self.obstacle is not None and self.obstacle not in OBSTACLE_SHAPES:
-            raise UnknownNameError("obstacle", self.obstacle, OBSTACLE_SHAPES)
-        if self.motion not in MOTIONS:
-            raise UnknownNameError("motion", self.motion, MOTIONS)
+        # The names and D_n are checked where they are defined: ``CellSpec``.
+        CellSpec(task=self.task, obstacle=self.obstacle, motion=self.motion, distance_noise=self.distance_noise)
         if self.control_hz <= 0 or self.physics_hz % self.control_hz:
             raise ConfigError(f"physics_hz ({self.physics_hz}) must be a positive multiple of control_hz ({self.control_hz})")
-        if self.distance_noise < 0:
-            raise ConfigError(f"distance_noise is a standard deviation and must be >= 0, got {self.distance_noise}")
         if self.width < 16 or self.height < 16:
             raise ConfigError(f"image size must be at least 16x16, got {self.width}x{self.height}")
         distance.robot_key_points(self.robot_vertices)
