@@ -156,6 +156,10 @@ class TuneConfig:
     # The switch trials train and score on: the paper's (0), as the BO of §3.5 tuned it; a positive
     # radius tunes D_T, D_F, D_S for the task zone of ``planning.adaptive`` instead.
     task_zone: float = 0.0
+    # Tuning on recorded worlds (``learn.tune_worlds``): the LOG#EPISODE names every trial re-runs, with the
+    # shipped policies (or ``policy``), instead of training; empty: the training study of §3.5.
+    worlds: tuple[str, ...] = ()
+    policy: str | None = None
 
     def __post_init__(self) -> None:
         tasks = tuple(self.tasks)
@@ -167,6 +171,10 @@ class TuneConfig:
         if len(set(tasks)) != len(tasks):
             raise ConfigError(f"a task is named twice in {list(tasks)}")
         object.__setattr__(self, "tasks", tasks)
+        object.__setattr__(self, "worlds", tuple(self.worlds))
+        if self.policy is not None and (not self.worlds or len(tasks) != 1):
+            raise ConfigError("--policy FILE tunes one task's given policy on recorded worlds (--worlds): name one "
+                              "task, or leave --policy out for the shipped policies")
         if self.trials < 1:
             raise ConfigError(f"--trials must be at least 1, got {self.trials}")
         if self.steps < 1000:
@@ -187,6 +195,7 @@ class TuneConfig:
         out = asdict(self)
         out["tasks"] = list(self.tasks)
         out["space"] = {n: list(getattr(self.space, n)) for n in PARAMS}
+        out["worlds"] = list(self.worlds)
         return out
 
     @classmethod
@@ -201,6 +210,8 @@ class TuneConfig:
             data["weights"] = Weights(**data["weights"])
         if "tasks" in data:
             data["tasks"] = tuple(data["tasks"])
+        if "worlds" in data:
+            data["worlds"] = tuple(data["worlds"])
         return cls(**data)
 
     def identity(self) -> dict:
@@ -298,6 +309,8 @@ class TrialSpec:
     task_zone: float = 0.0
     init: dict[str, str] = field(default_factory=dict)
     progress: bool = False  # a training bar per task: how it looks, not what it computes
+    worlds: tuple[str, ...] = ()  # recorded worlds to re-run instead of training (``learn.tune_worlds``)
+    policy: str | None = None
 
 
 TrialFn = Callable[[TrialSpec], dict]
@@ -337,7 +350,7 @@ def _specs(config: TuneConfig, params: dict, iteration: int, root: Path) -> tupl
     """The trial's first stage and, for multi-fidelity, the continuation (``init`` filled in later)."""
     base = dict(params=params, iteration=iteration, tasks=config.tasks, episodes=config.episodes,
                 eval_seed=config.eval_seed, obstacle=config.obstacle, motion=config.motion, n_envs=config.n_envs,
-                task_zone=config.task_zone)
+                task_zone=config.task_zone, worlds=config.worlds, policy=config.policy)
     folder = root / f"iter_{iteration:03d}"
     if config.short_steps is None:
         return TrialSpec(stage="full", seed=derived_seed(config.seed, iteration, 0), steps=config.steps,

@@ -87,7 +87,9 @@ def _pct(v: float | None) -> str:
 
 def markdown_summary(summary: dict, final: dict | None = None) -> str:
     c = summary["config"]
-    lines = [f"# Tuning study: tasks {', '.join(c['tasks'])}", "",
+    where = (f" on {len(c['worlds'])} recorded worlds (each trial re-runs them with the "
+             f"{'given' if c.get('policy') else 'shipped'} policies: no training)" if c.get("worlds") else "")
+    lines = [f"# Tuning study: tasks {', '.join(c['tasks'])}{where}", "",
              f"{summary['evaluations']} evaluations, converged: {summary['converged']}, best-so-far within 5% of the "
              f"final best after {summary['evaluations_to_within_5pct']} evaluations; {summary['train_steps']:,} "
              f"training cell steps, {summary['eval_steps']:,} evaluation cell steps.", "",
@@ -118,6 +120,15 @@ def markdown_summary(summary: dict, final: dict | None = None) -> str:
                 lines.append(f"| **{where} mean** | **{_pct(mean['success_rate'])}** | **{_pct(mean['overtime_rate'])}** | "
                              f"**{_pct(mean['collision_rate'])}** |")
         lines.append("| paper (§4.2.1) | 98.2% | 1.0% | 0.8% |")
+    held = summary.get("held_out")
+    if held:
+        n = max(c["episodes"] for c in held.values())
+        lines += ["", f"Held out: {n} recorded episodes the study never saw, re-run in their logged worlds.", "",
+                  "| parameters | D_T | D_F | D_S | success | overtime | collision | Y_BO |", "|---|---|---|---|---|---|---|---|"]
+        for name, c in held.items():
+            p = c["params"]
+            lines.append(f"| {name} | {p['D_T']:.3f} | {p['D_F']:.3f} | {p['D_S']:.4f} | {_pct(c['success_rate'])} | "
+                         f"{_pct(c['overtime_rate'])} | {_pct(c['collision_rate'])} | {c['value']:.4f} |")
     return "\n".join(lines) + "\n"
 
 

@@ -21,7 +21,7 @@ from planning.stages import Stage
 from planning.transforms import apply_delta, down_pose, matrix_to_rotvec
 
 __all__ = ["CellView", "View", "OBS_DIM", "ACT_DIM", "WORKSPACE_LOW", "WORKSPACE_HIGH", "observation", "observation_batch", "rl_goal",
-           "rl_goal_batch", "GeometryController", "JointMotion", "limit_joint_step", "max_joint_step",
+           "rl_goal_batch", "GeometryController", "JointMotion", "limit_joint_step", "scale_joint_step", "max_joint_step",
            "MAX_JOINT_STEP"]
 
 OBS_DIM = 24  # Eq. 5: P_g (6), P_t (6), P_o (6), P_p (3), D_ro, D_gt, D_gp
@@ -171,6 +171,16 @@ def limit_joint_step(q_new: np.ndarray, q_current: np.ndarray, max_step: np.ndar
     return q_current + np.clip(np.asarray(q_new) - q_current, -max_step, max_step)
 
 
+def scale_joint_step(q_new: np.ndarray, q_current: np.ndarray, max_step: np.ndarray = MAX_JOINT_STEP) -> np.ndarray:
+    """As far toward q_new from q_current as ``max_step`` allows, every joint by the same fraction: the step keeps
+    its direction in joint space, so the TCP stays near its line (a clip per joint bends it: the joints that are
+    not limited arrive first)."""
+    q_current = np.asarray(q_current)
+    d = np.asarray(q_new) - q_current
+    over = np.max(np.abs(d) / max_step)
+    return q_current + d / over if over > 1.0 else q_current + d
+
+
 @dataclass
 class JointMotion:
     """Joint targets for TCP goals, one control step at a time, speed-limited. A move that needs more
@@ -183,7 +193,9 @@ class JointMotion:
     from the measured joints alone, as the twin has always run); with a cap, each step is also limited from
     the target the robot runs (``executed``, which a real robot's state names; the last command where it has
     not said): a controller limits the speed between the targets it is given, and the measured joints lag
-    them (or stop at a contact)."""
+    them (or stop at a contact). Under a cap most steps are limited, so they are scaled as a whole
+    (``scale_joint_step``): a clip per joint bent the TCP's path by 1-2 cm on a fast descent, into the part
+    below it. Without one, the clip per joint the twin has always run."""
 
     speed_cap: float = 0.0
     pending: np.ndarray | None = None
@@ -197,7 +209,7 @@ class JointMotion:
         if self.pending is not None and tcp_z < RL_FLOOR:
             self.pending = None
         if self.pending is not None:
-            q = limit_joint_step(self.pending, self.last if self.last is not None else q_current, self.max_step)
+            q = self._limit(self.pending, self.last if self.last is not None else q_current)
             q = self._from_running(q)
             if np.array_equal(q, self.pending):
                 self.pending = None
@@ -208,7 +220,7 @@ class JointMotion:
             return None
         if np.any(np.abs(result.q - q_current) > self.max_step) and tcp_z >= RL_FLOOR:
             self.pending = result.q
-        self.last = self._from_running(limit_joint_step(result.q, q_current, self.max_step))
+        self.last = self._from_running(self._limit(result.q, q_current))
         return self.last
 
     def _from_running(self, q: np.ndarray) -> np.ndarray:
@@ -216,4 +228,7 @@ class JointMotion:
         if not self.speed_cap:
             return q
         running = self.executed if self.executed is not None else self.last
-        return q if running is None else limit_joint_step(q, running, self.max_step)
+        return q if running is None else scale_joint_step(q, running, self.max_step)
+
+    def _limit(self, q_new: np.ndarray, q_from: np.ndarray) -> np.ndarray:
+        return (scale_joint_step if self.speed_cap else limit_joint_step)(q_new, q_from, self.max_step)

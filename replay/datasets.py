@@ -27,7 +27,7 @@ from pathlib import Path
 from twincell import numerics
 from twincell.errors import ConfigError, TwincellError
 
-__all__ = ["Golden", "GOLDEN", "MANIFEST", "FIELDS", "catalog", "filter_rows", "load_manifest", "bless",
+__all__ = ["Golden", "GOLDEN", "MANIFEST", "FIELDS", "log_files", "catalog", "filter_rows", "load_manifest", "bless",
            "show"]
 
 MANIFEST = "manifest.json"
@@ -125,8 +125,10 @@ def _images(info: dict) -> str:
     return "full" if all(a >= b for a, b in zip(camera, FULL_IMAGES)) else "reduced"
 
 
-def _log_rows(path: Path, manifest: dict, progress: bool = False) -> list[dict]:
-    """One row per episode of the log (one row for a log without a readable episode)."""
+def _log_rows(path: Path, manifest: dict, progress: bool = False, scan: bool = False) -> list[dict]:
+    """One row per episode of the log (one row for a log without a readable episode): from its summary and
+    the chunks that hold its episode events, or, without a usable summary (``scan``: always), from every
+    record."""
     from replay.info import log_info
 
     name = path.stem
@@ -135,7 +137,7 @@ def _log_rows(path: Path, manifest: dict, progress: bool = False) -> list[dict]:
     if entry is not None:
         base["manifest"] = "ok" if entry.get("sha256") == _sha256(path) else "modified"
     try:
-        info = log_info(path, progress=progress)
+        info = log_info(path, progress=progress, scan=scan, channel_bytes=False)  # the rows show no channel bytes
     except (TwincellError, OSError, ValueError) as exc:
         return [{**dict.fromkeys(FIELDS), **base, "status": "unreadable", "error": str(exc), "images": None}]
     session = info["metadata"].get("session", {})
@@ -154,22 +156,30 @@ def _log_rows(path: Path, manifest: dict, progress: bool = False) -> list[dict]:
     return rows
 
 
-def catalog(directory: str | Path, progress: bool = False) -> list[dict]:
-    """Every ``.mcap`` in the folder (not its subfolders), one row per episode: the ``FIELDS`` (duration in
-    seconds of cell time, size in bytes of the whole log; ``status`` ok, damaged or unreadable; ``manifest``
-    ok, modified or None where the manifest does not list it), plus the file's path. ``progress`` shows a
-    bar over the logs and one over the bytes of each."""
-    from tqdm import tqdm
-
+def log_files(directory: str | Path) -> list[Path]:
+    """The logs of a folder, sorted: its ``.mcap`` files, not its subfolders' (a name that starts with a dot
+    is a log that bless is still writing)."""
     directory = Path(directory)
     if not directory.is_dir():
         raise ConfigError(f"{directory}: no such folder")
+    return [p for p in sorted(directory.glob("*.mcap")) if not p.name.startswith(".")]
+
+
+def catalog(directory: str | Path, progress: bool = False, scan: bool = False) -> list[dict]:
+    """Every ``.mcap`` in the folder (not its subfolders), one row per episode: the ``FIELDS`` (duration in
+    seconds of cell time, size in bytes of the whole log; ``status`` ok, damaged or unreadable; ``manifest``
+    ok, modified or None where the manifest does not list it), plus the file's path. An intact log is read
+    through its summary (``replay.info``); ``scan`` reads every record of every log instead, which also
+    finds damage inside chunks the summary path does not open. ``progress`` shows a bar over the logs and
+    one over the bytes of each log that is scanned."""
+    from tqdm import tqdm
+
+    directory = Path(directory)
+    logs = log_files(directory)
     manifest = load_manifest(directory)
-    # a name that starts with a dot is a log that bless is still writing
-    logs = [p for p in sorted(directory.glob("*.mcap")) if not p.name.startswith(".")]
     rows = []
     for path in tqdm(logs, desc="catalog", unit="log", disable=not progress, leave=False):
-        rows.extend(_log_rows(path, manifest, progress))
+        rows.extend(_log_rows(path, manifest, progress, scan))
     return rows
 
 

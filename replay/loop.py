@@ -20,7 +20,7 @@ from capture.cores.twin_update import RestingFrame
 from capture.messages import EpisodeOutcome
 from capture.nodes.base import SessionSettings
 
-__all__ = ["EpisodeRun", "run_episode", "Loop"]
+__all__ = ["EpisodeRun", "run_episode", "Loop", "simulated"]
 
 
 @dataclass(frozen=True)
@@ -51,14 +51,15 @@ class Loop:
         self.planner = PlannerCore(planner_config(settings, **(planner_changes or {})), policy=policy)
 
     def run(self, episode: int, seed: int, last: bool = True,
-            on_output: Callable[[Output], None] | None = None) -> EpisodeRun:
+            on_output: Callable[[Output], None] | None = None, world=None) -> EpisodeRun:
         """One episode from its seed to its end (success, collision or max_steps); ``on_output`` sees
-        every message the cores make, in the order they make them."""
+        every message the cores make, in the order they make them. ``world``: a logged episode's world
+        (``replay.world.LoggedWorld``) on the seed's job, in place of the seed's own."""
         from capture.messages import PlannerMode
 
         emit = on_output or (lambda _: None)
         lag = self.settings.perception_lag
-        outputs = self.plant.start_episode(episode, seed, last=last)
+        outputs = self.plant.start_episode(episode, seed, last=last, world=world)
         start = next(o.message for o in outputs if o.suffix == "episode")
         self.twin.start_episode(start, episode)
         self.planner.start_episode(start, episode)
@@ -113,6 +114,14 @@ class Loop:
             outputs = self.plant.step(command.message, command.sequence)
         outcome = self.plant.outcome if self.plant.done else EpisodeOutcome.EPISODE_OUTCOME_ABORTED
         return EpisodeRun(episode, seed, int(outcome), int(self.plant.state.step), float(min_d_ro), rl, halted)
+
+
+def simulated(settings: SessionSettings) -> SessionSettings:
+    """A session's settings for re-simulating its episodes in the twin's cell: a real cell's (its robot, its
+    networked camera, the real clock) become the lockstep plant's with its camera at the same size and rate."""
+    if settings.robot is None:
+        return settings
+    return dataclasses.replace(settings, robot=None, camera="plant", clock="lockstep", inject=None)
 
 
 def run_episode(settings: SessionSettings, episode: int, seed: int, planner_changes: dict | None = None,

@@ -29,7 +29,8 @@ from replay.timeline import SessionTimeline, foxglove_stamp, session_starts
 from twincell import numerics
 from twincell.errors import ConfigError
 
-__all__ = ["CORES", "EXIT_CODES", "REAL_WORLD", "FieldDiff", "Divergence", "VerifyReport", "verify", "field_diffs"]
+__all__ = ["CORES", "EXIT_CODES", "REAL_WORLD", "FieldDiff", "Divergence", "VerifyReport", "verify", "field_diffs",
+           "verify_logs", "batch_verdict", "batch_summary"]
 
 CORES = ("perception", "twin", "planner", "plant")
 _NOT_RESIMULATED = {"camera/color", "camera/depth", "camera/calibration"}  # the plant's re-run renders nothing
@@ -370,16 +371,83 @@ def _rerun_planner(log: LoggedSession, checker: _Checker, tick: Callable[[], Non
     checker.finish(every=("planner/decision", "robot/command"))
 
 
-def _rerun_plant(log: LoggedSession, checker: _Checker, tick: Callable[[], None]) -> None:
+PLANT_OUTPUTS = ("robot/state", "tf", "plant/truth", "episode")
+
+
+@dataclass(frozen=True)
+class _PlantCarry:
+    """What an episode's plant re-run takes from the episodes before it: the plant's sequence numbers, the
+    episode it ran last and whether that one ended, and the session clock after it (ns). Every episode is
+    otherwise reset from its seed (the cell is rebuilt), so an episode re-run from the same carry makes the
+    same messages in any process."""
+
+    counts: tuple[tuple[str, int], ...]
+    episode: int
+    done: bool
+    clock_ns: int
+
+    @classmethod
+    def of(cls, core) -> _PlantCarry:
+        from capture.cores.convert import session_clock
+
+        clock = session_clock(core.start_ns, core.state.time) if core.state is not None else core.start_ns
+        return cls(tuple(sorted((k, v) for k, v in core.seq.counts.items() if v)), core.episode, core.done, clock)
+
+    def resume(self, core) -> None:
+        """Put ``core`` where this carry says (its next ``start_episode`` reads nothing else of the past)."""
+        core.seq.counts = dict(self.counts)
+        core.episode, core.done, core.start_ns, core.state = self.episode, self.done, self.clock_ns, None
+
+
+_FRESH = _PlantCarry((), -1, True, 0)  # a new PlantCore's
+
+
+@dataclass
+class _PlantPlan:
+    """The logged robot states of each episode (the malformed ones counted as divergences once, here)."""
+
+    states: dict[int, list[Logged]]
+    episodes: list[int]
+    last_episode: int
+    camera: bool
+
+    @classmethod
+    def of(cls, log: LoggedSession, checker: _Checker) -> _PlantPlan:
+        from capture.nodes.configs import plant_config
+
+        states: dict[int, list[Logged]] = {}
+        for logged in log.ordered("robot/state"):
+            checker.guard(lambda x: states.setdefault(x.message.header.episode, []).append(x), logged)
+        return cls(states, sorted(log.starts), len(log.settings.seeds) - 1, plant_config(log.settings).camera)
+
+    def guess(self, log: LoggedSession, episode: int) -> _PlantCarry | None:
+        """The carry the episodes before ``episode`` leave, as the log tells it (its start event and first
+        robot state name the sequence numbers and the session clock); None where it cannot tell. Only a
+        guess: a re-run that did not leave it is run again from what it did leave."""
+        from capture.cores.convert import session_ns
+
+        states = self.states.get(episode)
+        if not states:
+            return None
+        start, n = log.starts[episode], states[0].raw.sequence - 1
+        counts = {"episode": start.header.sequence - 1, "robot/state": n, "tf": n, "plant/truth": n}
+        if self.camera:  # the first state's frame: the camera counts one frame a tick, all three topics together
+            counts.update(dict.fromkeys(("camera/color", "camera/depth", "camera/calibration"),
+                                        states[0].message.camera_sequence - 1))
+        return _PlantCarry(tuple(sorted((k, v) for k, v in counts.items() if v > 0)), episode - 1, True,
+                           session_ns(start.session_start))
+
+
+def _plant_core(log: LoggedSession):
     from capture.cores.plant import PlantCore
     from capture.nodes.configs import plant_config
 
-    core = PlantCore(dataclasses.replace(plant_config(log.settings), render=False))
-    states: dict[int, list[Logged]] = {}
-    for logged in log.ordered("robot/state"):
-        checker.guard(lambda x: states.setdefault(x.message.header.episode, []).append(x), logged)
-    last_episode = len(log.settings.seeds) - 1
+    return PlantCore(dataclasses.replace(plant_config(log.settings), render=False))
 
+
+def _plant_episode(log: LoggedSession, core, checker: _Checker, plan: _PlantPlan, episode: int,
+                   tick: Callable[[], None]) -> None:
+    """Re-run one episode of the plant from its seed and the commands its logged robot states executed."""
     def step(logged: Logged) -> bool:
         refs = log.inputs(logged.message)
         command = log.get("robot/command", refs["robot/command"]) if "robot/command" in refs else None
@@ -389,23 +457,75 @@ def _rerun_plant(log: LoggedSession, checker: _Checker, tick: Callable[[], None]
         checker.check(core.step(command.message if command else None, command.raw.sequence if command else 0), logged)
         return True
 
-    for episode in sorted(log.starts):
-        start = log.starts[episode]
-        logged_states = states.get(episode, [])
-        trigger = logged_states[0] if logged_states else log.get("episode", start.header.sequence)
-        # The plant's session clock goes on from the episode before, where that one was re-run to its end;
-        # otherwise (the log lacks it, or part of it) the episode is placed where its start event says.
-        placed = None if episode == 0 or (core.episode == episode - 1 and core.done) else float(start.session_start)
-        checker.check(core.start_episode(episode, int(start.seed), last=episode == last_episode,
-                                         session_start=placed), trigger)
-        for logged in logged_states[1:]:
-            tick()
-            if core.done or not checker.guard(step, logged):
-                break
-        end = log.ends.get(episode)
-        if not core.done and end is not None and end.outcome == EpisodeOutcome.EPISODE_OUTCOME_ABORTED:
-            checker.check([core.end_event(end.outcome)], log.get("episode", end.header.sequence))
-    checker.finish(produced=("robot/state", "tf", "plant/truth", "episode"))
+    start = log.starts[episode]
+    logged_states = plan.states.get(episode, [])
+    trigger = logged_states[0] if logged_states else log.get("episode", start.header.sequence)
+    # The plant's session clock goes on from the episode before, where that one was re-run to its end;
+    # otherwise (the log lacks it, or part of it) the episode is placed where its start event says.
+    placed = None if episode == 0 or (core.episode == episode - 1 and core.done) else float(start.session_start)
+    checker.check(core.start_episode(episode, int(start.seed), last=episode == plan.last_episode,
+                                     session_start=placed), trigger)
+    for logged in logged_states[1:]:
+        tick()
+        if core.done or not checker.guard(step, logged):
+            break
+    end = log.ends.get(episode)
+    if not core.done and end is not None and end.outcome == EpisodeOutcome.EPISODE_OUTCOME_ABORTED:
+        checker.check([core.end_event(end.outcome)], log.get("episode", end.header.sequence))
+
+
+def _rerun_plant(log: LoggedSession, checker: _Checker, tick: Callable[[], None]) -> None:
+    core = _plant_core(log)
+    plan = _PlantPlan.of(log, checker)
+    for episode in plan.episodes:
+        _plant_episode(log, core, checker, plan, episode, tick)
+    checker.finish(produced=PLANT_OUTPUTS)
+
+
+def _plant_tasks(log: LoggedSession, plan: _PlantPlan) -> list[tuple[tuple[int, ...], _PlantCarry]]:
+    """The plant's episodes cut into runs that can go to separate processes: each starts at an episode
+    whose carry the log tells (the first from a new core's), with the episodes after it that it cannot."""
+    tasks: list[tuple[list[int], _PlantCarry]] = []
+    for episode in plan.episodes:
+        carry = _FRESH if not tasks else plan.guess(log, episode)
+        if carry is None:
+            tasks[-1][0].append(episode)
+        else:
+            tasks.append(([episode], carry))
+    return [(tuple(e), c) for e, c in tasks]
+
+
+@dataclass
+class _PlantPart:
+    """One run of episodes: the carry it started from and left, what it checked and which outputs it made."""
+
+    carry_in: _PlantCarry
+    carry_out: _PlantCarry
+    result: CoreResult
+    produced: dict[str, set[int]]
+
+
+def _run_plant_part(log: LoggedSession, core, plan: _PlantPlan, episodes: tuple[int, ...], carry: _PlantCarry,
+                    tick: Callable[[], None], tolerant: bool) -> _PlantPart:
+    checker = _Checker("plant", log, _NOT_RESIMULATED, tolerant)
+    carry.resume(core)
+    for episode in episodes:
+        _plant_episode(log, core, checker, plan, episode, tick)
+    return _PlantPart(carry, _PlantCarry.of(core), checker.result, checker.produced)
+
+
+def _merge(into: _Checker, part: _PlantPart) -> None:
+    """Add a run's counts and outputs to ``into`` as if it had run there, after what ``into`` has seen."""
+    r, p = into.result, part.result
+    r.checked += p.checked
+    r.divergent += p.divergent
+    r.equivalent += p.equivalent
+    for k, v in p.max_delta.items():
+        r.max_delta[k] = max(v, r.max_delta.get(k, 0.0))
+    if p.first is not None and (r.first is None or p.first.order < r.first.order):
+        r.first = p.first
+    for suffix, made in part.produced.items():
+        into.produced.setdefault(suffix, set()).update(made)
 
 
 # -- the verb ---------------------------------------------------------------------------------------
@@ -422,10 +542,14 @@ def _rerun(name: str, log: LoggedSession, changes: dict, tick: Callable[[], None
     return checker.result
 
 
-_FORKED: dict = {}  # what forked workers inherit: the loaded log and the progress counter
+_FORKED: dict = {}  # what forked workers inherit: the loaded log, the plant's plan and the progress counter
+
+# Rough CPU cost of one message per core (this machine, relative): the longest tasks go first.
+_COST = {"perception": 15.0, "twin": 1.0, "planner": 1.0, "plant": 2.0}
 
 
-def _worker(name: str) -> CoreResult:
+def _worker(task: tuple) -> CoreResult | _PlantPart:
+    """One task in a forked process: a whole core, or a run of the plant's episodes."""
     log, changes, counter = _FORKED["log"], _FORKED["changes"], _FORKED["counter"]
     pending = 0
 
@@ -437,25 +561,50 @@ def _worker(name: str) -> CoreResult:
                 counter.value += pending
             pending = 0
 
-    result = _rerun(name, log, changes, tick, _FORKED["tolerant"])
+    if task[0] == "plant":
+        if "plant_core" not in _FORKED:  # one core a process: start_episode rebuilds its cell anyway
+            _FORKED["plant_core"] = _plant_core(log)
+        result = _run_plant_part(log, _FORKED["plant_core"], _FORKED["plan"], task[1], task[2], tick,
+                                 _FORKED["tolerant"])
+    else:
+        result = _rerun(task[1], log, changes, tick, _FORKED["tolerant"])
     with counter.get_lock():
         counter.value += pending
     return result
 
 
-def _rerun_parallel(names: list[str], log: LoggedSession, changes: dict, workers: int, bar,
-                    tolerant: bool) -> dict[str, CoreResult]:
-    """Each core in a process of its own: they depend only on the log, never on each other. Forked, so
-    that the loaded log is shared, not sent."""
+def _tasks(names: list[str], log: LoggedSession, work: dict[str, int], split_plant: bool,
+           tolerant: bool) -> tuple[list[tuple], _Checker | None, _PlantPlan | None]:
+    """The work of a parallel re-run, longest first: one task per core, and the plant's cut by episode
+    (``_plant_tasks``), whose merged checker and plan come back too."""
+    tasks = [(_COST[n] * work[n], ("core", n)) for n in names if n != "plant" or not split_plant]
+    checker = plan = None
+    if split_plant and "plant" in names:
+        checker = _Checker("plant", log, _NOT_RESIMULATED, tolerant)
+        plan = _PlantPlan.of(log, checker)
+        for episodes, carry in _plant_tasks(log, plan):
+            states = sum(len(plan.states.get(e, ())) for e in episodes)
+            tasks.append((_COST["plant"] * states, ("plant", episodes, carry)))
+    tasks.sort(key=lambda t: -t[0])
+    return [t for _, t in tasks], checker, plan
+
+
+def _rerun_parallel(tasks: list[tuple], log: LoggedSession, changes: dict, workers: int, bar, tolerant: bool,
+                    plant: _Checker | None, plan: _PlantPlan | None) -> dict[str, CoreResult]:
+    """Each core in a process of its own, and the plant's episodes split over processes: they depend only
+    on the log, never on each other. Forked, so that the loaded log is shared, not sent. The plant's runs
+    are merged in episode order; one that started from a carry its predecessor did not leave (the log
+    lied, or an episode before diverged) is run again here from the carry it did leave, so the result is
+    the serial re-run's, count for count."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, wait
 
     ctx = mp.get_context("fork")
     counter = ctx.Value("l", 0)
-    _FORKED.update(log=log, changes=changes, counter=counter, tolerant=tolerant)
+    _FORKED.update(log=log, changes=changes, counter=counter, tolerant=tolerant, plan=plan)
     try:
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            futures = {pool.submit(_worker, name): name for name in names}
+            futures = {pool.submit(_worker, task): task for task in tasks}
             done_count = 0
             while True:
                 done, pending = wait(futures, timeout=0.1)
@@ -463,18 +612,34 @@ def _rerun_parallel(names: list[str], log: LoggedSession, changes: dict, workers
                 done_count = counter.value
                 if not pending:
                     break
-            return {futures[f]: f.result() for f in futures}
+            out = {futures[f]: f.result() for f in futures}
     finally:
         _FORKED.clear()
+    results = {task[1]: r for task, r in out.items() if task[0] == "core"}
+    if plant is not None:
+        parts = sorted(((task[1], r) for task, r in out.items() if task[0] == "plant"), key=lambda p: p[0])
+        carry, core = _FRESH, None
+        for episodes, part in parts:
+            if part.carry_in != carry:
+                core = core or _plant_core(log)
+                part = _run_plant_part(log, core, plan, episodes, carry, bar.update, tolerant)
+            _merge(plant, part)
+            carry = part.carry_out
+        plant.finish(produced=PLANT_OUTPUTS)
+        results["plant"] = plant.result
+    return results
 
 
 def verify(path: str, cores: tuple[str, ...] = CORES, changes: dict | None = None, progress: bool = False,
-           log: LoggedSession | None = None, workers: int | None = None, tolerant: bool = False) -> VerifyReport:
+           log: LoggedSession | None = None, workers: int | None = None, tolerant: bool = False,
+           split_plant: bool = True) -> VerifyReport:
     """Re-run ``cores`` on the log at ``path`` (``changes``: planner fields to alter, for a test that
     must see a divergence), each in a process of its own up to ``workers`` (default: the CPUs; 1: all
-    in this process). Perception is skipped, with a reason, when the log holds no images. ``tolerant``:
-    a message whose bytes differ but whose every field is within ``replay.tolerance`` counts as
-    equivalent, not divergent (for a machine that cannot give the same bits)."""
+    in this process), the plant's episodes split over those processes too (each episode is reset from
+    its seed; the report is the serial one's, count for count). Perception is skipped, with a reason,
+    when the log holds no images. ``tolerant``: a message whose bytes differ but whose every field is
+    within ``replay.tolerance`` counts as equivalent, not divergent (for a machine that cannot give the
+    same bits). ``split_plant=False`` keeps the plant in one process, as before the split (to measure it)."""
     unknown = [c for c in cores if c not in CORES]
     if unknown:
         raise ConfigError(f"unknown cores {unknown}; verify re-runs {', '.join(CORES)}")
@@ -494,12 +659,15 @@ def verify(path: str, cores: tuple[str, ...] = CORES, changes: dict | None = Non
         else:
             run.append(name)
     bar = _progress(sum(work[c] for c in run), progress)
-    workers = min(len(run), os.cpu_count() or 1) if workers is None else max(1, min(workers, len(run)))
+    cpus = os.cpu_count() or 1
+    split = split_plant and ((workers is None and cpus > 1) or (workers is not None and workers > 1))
+    tasks, plant, plan = _tasks(run, log, work, split, tolerant)
+    workers = min(len(tasks), cpus) if workers is None else max(1, min(workers, len(tasks)))
     if workers <= 1:
         for name in run:
             results[name] = _rerun(name, log, changes or {}, bar.update, tolerant)
     else:
-        results.update(_rerun_parallel(run, log, changes or {}, workers, bar, tolerant))
+        results.update(_rerun_parallel(tasks, log, changes or {}, workers, bar, tolerant, plant, plan))
     bar.close()
     results = {name: results[name] for name in cores}
     report = VerifyReport(str(path), results, time.perf_counter() - began, log.cell_seconds,
@@ -527,6 +695,51 @@ def _progress(total: int, show: bool):
 
 #: verify's exit status per verdict (2 stays the CLI's: a bad argument or an unreadable log).
 EXIT_CODES = {"identical": 0, "diverged": 1, "equivalent": 3, "damaged": 1, "empty": 1}
+#: The verdicts of a batch, worst first: the batch exits with the first one any of its logs has.
+BATCH_ORDER = ("diverged", "damaged", "empty", "unreadable", "failed", "equivalent", "identical")
+
+
+# -- many logs ---------------------------------------------------------------------------------------
+def _verify_one(path: str, cores: tuple[str, ...], changes: dict, tolerant: bool) -> VerifyReport:
+    return verify(path, cores, changes, workers=1, tolerant=tolerant)  # one process a log: the batch is the parallelism
+
+
+def verify_logs(paths, cores: tuple[str, ...] = CORES, changes: dict | None = None, *, tolerant: bool = False,
+                jobs: int | None = None, ray_address: str | None = None, progress: bool = False,
+                on_result=None) -> list:
+    """``verify`` every log, each in one process, the logs in parallel over the local cores (``jobs``) or
+    on the Ray cluster at ``ray_address`` (``replay.fleet.run_over_logs``): a ``LogResult`` per log in
+    input order, whose value is its ``VerifyReport``, or whose error says why it could not be verified
+    (not a session log, not MCAP); the other logs go on."""
+    from functools import partial
+
+    from replay.fleet import run_over_logs
+
+    unknown = [c for c in cores if c not in CORES]
+    if unknown:
+        raise ConfigError(f"unknown cores {unknown}; verify re-runs {', '.join(CORES)}")
+    job = partial(_verify_one, cores=tuple(cores), changes=dict(changes or {}), tolerant=tolerant)
+    return run_over_logs(paths, job, jobs=jobs, ray_address=ray_address, progress=progress, desc="verify",
+                         on_result=on_result)
+
+
+def batch_verdict(result) -> str:
+    """A log's verdict in a batch: its report's, or unreadable (a bad log) or failed (a bug) without one."""
+    if result.ok:
+        return result.value.verdict
+    return "failed" if result.unexpected else "unreadable"
+
+
+def batch_summary(results: list, seconds: float) -> dict:
+    """How many logs had each verdict, the logs a second and the batch's exit status: 1 when any log
+    diverged (or is damaged or empty), else 2 when any could not be verified, else 3 when any is only
+    equivalent, else 0."""
+    verdicts = [batch_verdict(r) for r in results]
+    counts = {v: verdicts.count(v) for v in BATCH_ORDER}
+    worst = next((v for v in BATCH_ORDER if counts[v]), "identical")
+    code = {"unreadable": 2, "failed": 2}.get(worst, EXIT_CODES.get(worst, 1))
+    return {"logs": len(results), **counts, "seconds": round(seconds, 3),
+            "logs_per_s": round(len(results) / seconds, 3) if seconds > 0 else None, "exit": code}
 
 
 def _short(v) -> str:

@@ -285,6 +285,29 @@ class Cell:
         self._state = self._observe()
         return self._state
 
+    def enter_world(self, target_pose: np.ndarray | None, motion=None, arm: np.ndarray | None = None) -> CellState:
+        """After ``reset``: make the episode a logged one's. The task's fixture is laid out around the target's
+        logged start (``locate``), the obstacle follows ``motion`` (a ``LoggedPath``, or any object with
+        ``position(t)``), the arm starts at the logged joints with the gripper open. None keeps the seed's."""
+        if self.seed is None:
+            raise ConfigError("call reset(seed) before enter_world()")
+        if target_pose is not None:
+            self.locate(target_pose)
+        if motion is not None and self.obstacle is not None:
+            self.motion = motion
+            self.obstacle.set_pose(sapien.Pose(self.motion.position(0.0)))
+        if arm is not None:
+            q6 = np.asarray(arm, float)
+            if q6.shape != (6,) or not np.all(np.isfinite(q6)):
+                raise ConfigError(f"the arm's start needs 6 finite joint angles, got {arm!r}")
+            q = np.concatenate([np.clip(q6, zu3.LOWER, zu3.UPPER), [zu3.FINGER_TRAVEL, zu3.FINGER_TRAVEL]])
+            self.robot.set_qpos(q)
+            self.robot.set_qvel(np.zeros_like(q))
+            self._set_targets(q)
+            self._q_target = q[:6].copy()
+        self._state = self._observe()
+        return self._state
+
     def _set_targets(self, q: np.ndarray) -> None:
         for joint, target in zip(self.robot.active_joints, q):
             joint.set_drive_target(float(target))
@@ -319,6 +342,16 @@ class Cell:
         self._step += 1
         self._state = self._observe()
         return self._state
+
+    def locate(self, target_pose: np.ndarray) -> None:
+        """Lay the task's fixture out around its target's first sighting (``TaskFixture.locate``): a twin of
+        a real cell, whose world has no seed to lay it out from. Call it after ``reset``, before ``sync``."""
+        if self.seed is None:
+            raise ConfigError("call reset(seed) before locate()")
+        pose = np.asarray(target_pose, float)
+        if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+            raise ConfigError(f"locate needs a finite 4x4 target pose, got {target_pose!r}")
+        self.task.locate(pose)
 
     def sync(self, qpos: np.ndarray, gripper_width: float, gripper_open: bool, obstacle_pose: np.ndarray | None,
              target_pose: np.ndarray | None) -> CellState:

@@ -12,7 +12,8 @@ import numpy as np
 
 from twincell.errors import UnknownNameError
 
-__all__ = ["OBSTACLE_SHAPES", "MOTIONS", "ObstacleMotion", "obstacle_half_extents", "sample_motion", "rail_position", "RAIL"]
+__all__ = ["OBSTACLE_SHAPES", "MOTIONS", "ObstacleMotion", "LoggedPath", "obstacle_half_extents", "sample_motion",
+           "rail_position", "rail_bounds", "RAIL"]
 
 # Full extents (x, y, z) in metres: the paper's PLA plate and its two variants.
 OBSTACLE_SHAPES: dict[str, tuple[float, float, float]] = {
@@ -30,6 +31,7 @@ RAIL = {
     "z": (0.18, 0.18, 0.38),
 }
 SPEED_RANGE = (0.05, 0.10)  # m/s
+_AXES = {"1d": ("y",), "2d": ("x", "y"), "3d": ("x", "y", "z")}
 
 
 def obstacle_half_extents(shape: str) -> np.ndarray:
@@ -59,6 +61,79 @@ class ObstacleMotion:
         return np.where(hi > lo, np.where(u <= span, 1.0, -1.0) * np.asarray(self.velocity), 0.0)
 
 
+@dataclass(frozen=True)
+class LoggedPath:
+    """The obstacle's centre as a log saw it: samples (``times`` s of cell time, ``positions`` m), linear between
+    them. The obstacle's motion does not depend on the arm, so the path stays valid under another planner.
+
+    Before the first sample it is at the first; past the last it goes on along its rail at the velocity of the
+    last ``tail`` s of samples, turning back at the rail's ends as the plate does (``ObstacleMotion``): a re-run
+    that outlasts the log meets a plate that keeps moving, not one that stops. ``beyond(t)`` says how far past
+    the log a time is, for a re-run to report."""
+
+    times: tuple[float, ...]
+    positions: tuple[tuple[float, float, float], ...]
+    low: tuple[float, float, float]
+    high: tuple[float, float, float]
+    tail: float = 0.5
+
+    def __post_init__(self) -> None:
+        t, p = np.asarray(self.times, float), np.asarray(self.positions, float)
+        if len(t) < 2 or np.any(np.diff(t) <= 0) or not np.all(np.isfinite(t)):
+            raise ValueError(f"a logged path needs two or more samples at increasing times, got {len(t)}")
+        if p.shape != (len(t), 3):
+            raise ValueError("a logged path needs one (x, y, z) position per time")
+        # The samples as arrays, once: the cell asks for the position every physics substep.
+        object.__setattr__(self, "_t", t)
+        object.__setattr__(self, "_p", p)
+        object.__setattr__(self, "_tail", self._tail_motion())
+
+    @property
+    def end(self) -> float:
+        return float(self.times[-1])
+
+    def beyond(self, t: float) -> float:
+        """s past the last logged sample (0 within the log)."""
+        return max(0.0, float(t) - self.end)
+
+    def _tail_motion(self) -> ObstacleMotion:
+        t, p = self._t, self._p
+        first = max(int(np.searchsorted(t, t[-1] - self.tail)), 0)
+        first = min(first, len(t) - 2)
+        velocity = (p[-1] - p[first]) / (t[-1] - t[first])
+        low, high = np.asarray(self.low), np.asarray(self.high)
+        velocity = np.where(high > low, velocity, 0.0)
+        return ObstacleMotion(tuple(map(float, np.clip(p[-1], low, high))), tuple(map(float, velocity)), self.low,
+                              self.high)
+
+    def position(self, t: float | np.ndarray) -> np.ndarray:
+        """Centre position at time(s) t: shape (3,) or (len(t), 3)."""
+        tt = np.asarray(t, dtype=float)
+        times, p = self._t, self._p
+        inside = np.stack([np.interp(np.clip(tt, times[0], times[-1]), times, p[:, k]) for k in range(3)], axis=-1)
+        if np.all(tt <= times[-1]):
+            return inside
+        after = self._tail.position(np.maximum(tt - times[-1], 0.0))
+        return np.where((tt > times[-1])[..., None], after, inside)
+
+    def velocity_at(self, t: float) -> np.ndarray:
+        if t > self.end:
+            return self._tail.velocity_at(t - self.end)
+        times, p = self._t, self._p
+        i = int(np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 2))
+        return (p[i + 1] - p[i]) / (times[i + 1] - times[i])
+
+
+def rail_bounds(motion: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The rail's (low, high) per axis for ``motion``: the fixed value on the axes it does not move along."""
+    if motion not in MOTIONS:
+        raise UnknownNameError("motion", motion, MOTIONS)
+    axes = _AXES[motion]
+    low = tuple(RAIL[n][1] if n in axes else RAIL[n][0] for n in "xyz")
+    high = tuple(RAIL[n][2] if n in axes else RAIL[n][0] for n in "xyz")
+    return low, high
+
+
 def rail_position(start: np.ndarray, velocity: np.ndarray, low: np.ndarray, high: np.ndarray,
                   t: np.ndarray) -> np.ndarray:
     """The triangle wave of ``ObstacleMotion.position``, broadcast over any leading dims (many cells at once)."""
@@ -72,20 +147,13 @@ def rail_position(start: np.ndarray, velocity: np.ndarray, low: np.ndarray, high
 
 def sample_motion(motion: str, rng: np.random.Generator) -> ObstacleMotion:
     """Random start and 5-10 cm/s speed for one episode, drawn from the episode's generator."""
-    if motion not in MOTIONS:
-        raise UnknownNameError("motion", motion, MOTIONS)
-    axes = {"1d": ("y",), "2d": ("x", "y"), "3d": ("x", "y", "z")}[motion]
-    low, high, start = [], [], []
-    for name in ("x", "y", "z"):
-        fixed, lo, hi = RAIL[name]
-        if name in axes:
-            low.append(lo), high.append(hi), start.append(float(rng.uniform(lo, hi)))
-        else:
-            low.append(fixed), high.append(fixed), start.append(fixed)
+    low, high = rail_bounds(motion)
+    axes = _AXES[motion]
+    start = [float(rng.uniform(lo, hi)) if name in axes else lo for name, lo, hi in zip("xyz", low, high)]
     direction = rng.normal(size=len(axes))
     direction /= np.linalg.norm(direction)
     speed = float(rng.uniform(*SPEED_RANGE))
     velocity = [0.0, 0.0, 0.0]
     for name, d in zip(axes, direction):
         velocity["xyz".index(name)] = float(speed * d)
-    return ObstacleMotion(tuple(start), tuple(velocity), tuple(low), tuple(high))
+    return ObstacleMotion(tuple(start), tuple(velocity), low, high)

@@ -88,6 +88,18 @@ class TaskFixture(ABC):
         that puts their target there, within the joint's travel."""
         self.target_entity.set_pose(matrix_pose(np.asarray(pose, float)))
 
+    def locate(self, pose: np.ndarray) -> None:
+        """Lay the fixture out around its target's first sighting in an episode, the fixture at rest (the
+        drawer shut, the switch off, the button up, the cube where the push starts): a real cell's world has
+        no seed, so where the job's parts stand is what the camera first shows. The job itself (the place
+        area, the push's length) stays. Free parts are only moved."""
+        self.set_target_pose(pose)
+
+    def touched_pose(self, tcp: np.ndarray, target: np.ndarray) -> np.ndarray | None:
+        """Where the fingers at ``tcp`` prove a touched target to be that the camera cannot see (they hide it):
+        a part the fingers press cannot be above them. None when they prove nothing (the default)."""
+        return None
+
     def _dynamic(self, name: str, build_shapes, mass: float | None = None, kinematic=False) -> sapien.Entity:
         b = self.scene.create_actor_builder()
         build_shapes(b)
@@ -247,12 +259,17 @@ class DrawerOpen(_JointFixture):
         self._handle_offset = np.array([bar_x, 0.0, self.HANDLE_Z])
 
     def reset(self, rng: np.random.Generator) -> None:
-        xy = _region_xy(rng)
+        self._lay_out(_region_xy(rng))
+
+    def _lay_out(self, xy: np.ndarray) -> None:
         # Cabinet centre placed so the handle bar's centre lands at xy.
         self.art.set_root_pose(sapien.Pose([xy[0] - self._handle_offset[0], xy[1], 0.0]))
         self.art.set_qpos(np.zeros(1))
         self.art.set_qvel(np.zeros(1))
         self.start = np.array([xy[0], xy[1], self.HANDLE_Z])
+
+    def locate(self, pose: np.ndarray) -> None:
+        self._lay_out(np.asarray(pose, float)[:2, 3])
 
     def _handle_position(self) -> np.ndarray:
         m = pose_matrix(self.drawer_link.entity.pose)
@@ -307,12 +324,19 @@ class LightSwitch(_JointFixture):
         self.target_entity = self.lever_link.entity
 
     def reset(self, rng: np.random.Generator) -> None:
-        xy = _region_xy(rng)
+        self._lay_out(_region_xy(rng))
+
+    def _lay_out(self, xy: np.ndarray) -> None:
         self.art.set_root_pose(sapien.Pose([xy[0], xy[1], 0.0]))
         self.start_sign = -1.0  # off: tilted toward the robot
         self.art.set_qpos(np.array([self.start_sign * self.STABLE]))
         self.art.set_qvel(np.zeros(1))
         self.pivot = np.array([xy[0], xy[1], self.PIVOT_Z])
+
+    def locate(self, pose: np.ndarray) -> None:
+        # The knob seen at the off position: the pivot is the lever's length back along its tilt.
+        knob_from_pivot = self.knob(-self.STABLE) - self.pivot
+        self._lay_out(np.asarray(pose, float)[:2, 3] - knob_from_pivot[:2])
 
     def tilt(self) -> float:
         """Lever angle about world y, positive toward +x (the joint's own coordinate)."""
@@ -353,7 +377,7 @@ class ButtonPress(_JointFixture):
     name = "button_press"
     grasp = False
     target_label = "button"
-    TOP_Z, TRAVEL, PRESS_FOR_SUCCESS = 0.05, 0.012, 0.008
+    TOP_Z, TRAVEL, PRESS_FOR_SUCCESS, CAP_RADIUS = 0.05, 0.012, 0.008, 0.012
 
     def build(self) -> None:
         v, m = self.visual, self.materials
@@ -362,7 +386,7 @@ class ButtonPress(_JointFixture):
             add_box(b, [0.03, 0.03, 0.02], (0.3, 0.3, 0.35), v, m.smooth, sapien.Pose([0, 0, 0.02]))
 
         def button(b):
-            add_cylinder(b, 0.012, 0.005, (0.85, 0.1, 0.1), v, m.grip,
+            add_cylinder(b, self.CAP_RADIUS, 0.005, (0.85, 0.1, 0.1), v, m.grip,
                          sapien.Pose([0, 0, self.TOP_Z - 0.005], [0.7071068, 0, 0.7071068, 0]))
 
         # Prismatic joint along world z, expressed as the joint frame's x axis.
@@ -374,11 +398,16 @@ class ButtonPress(_JointFixture):
         self.target_entity = self.button_link.entity
 
     def reset(self, rng: np.random.Generator) -> None:
-        xy = _region_xy(rng)
+        self._lay_out(_region_xy(rng))
+
+    def _lay_out(self, xy: np.ndarray) -> None:
         self.art.set_root_pose(sapien.Pose([xy[0], xy[1], 0.0]))
         self.art.set_qpos(np.zeros(1))
         self.art.set_qvel(np.zeros(1))
         self.top = np.array([xy[0], xy[1], self.TOP_Z])
+
+    def locate(self, pose: np.ndarray) -> None:
+        self._lay_out(np.asarray(pose, float)[:2, 3])
 
     def depression(self) -> float:
         return -float(self.art.qpos[0])
@@ -394,6 +423,15 @@ class ButtonPress(_JointFixture):
 
     def progress(self) -> float:
         return self.depression()
+
+    def touched_pose(self, tcp: np.ndarray, target: np.ndarray) -> np.ndarray | None:
+        """The button's top is no higher than the fingertips while they are over its cap."""
+        fingertip = np.asarray(tcp, float)[:3, 3] - np.array([0.0, 0.0, FINGERTIP_BELOW_TCP])
+        if np.linalg.norm(fingertip[:2] - self.top[:2]) > self.CAP_RADIUS or fingertip[2] >= target[2, 3]:
+            return None
+        pressed = np.array(target, float)
+        pressed[2, 3] = max(fingertip[2], self.TOP_Z - self.TRAVEL)
+        return pressed
 
     def set_target_pose(self, pose: np.ndarray) -> None:
         depression = float(np.clip(self.TOP_Z - pose[2, 3], 0.0, self.TRAVEL))
@@ -420,10 +458,18 @@ class CubePush(TaskFixture):
         self.goal_marker = self._marker("goal_zone", [0.03, 0.03, 0.0005], (0.95, 0.85, 0.2))
 
     def reset(self, rng: np.random.Generator) -> None:
-        xy = _region_xy(rng)
+        self._lay_out(_region_xy(rng))
+
+    def _lay_out(self, xy: np.ndarray) -> None:
         self.cube.set_pose(sapien.Pose([xy[0], xy[1], self.HALF]))
         self._settle(self.cube)
         self.goal = np.array([xy[0] - self.PUSH, xy[1], self.HALF])
+        self._place_marker(self.goal_marker, self.goal)
+
+    def locate(self, pose: np.ndarray) -> None:
+        super().locate(pose)  # the cube as seen (its yaw too); the goal is the push's length toward the robot
+        p = np.asarray(pose, float)[:3, 3]
+        self.goal = np.array([p[0] - self.PUSH, p[1], self.HALF])
         self._place_marker(self.goal_marker, self.goal)
 
     def side(self) -> float:

@@ -133,17 +133,22 @@ class PlantCore:
         return topic_key(self.config.cell, suffix)
 
     def start_episode(self, episode: int, seed: int, last: bool = False,
-                      session_start: float | None = None) -> list[Output]:
+                      session_start: float | None = None, world=None) -> list[Output]:
         """Reset the cell for an episode: the start event (with the world), then the first robot state.
         The episode starts on the session clock one control period after the last one ended (the first at
         0 s); ``session_start`` (s) places it elsewhere, for a re-run that cannot run the episodes before
-        it (a log that lacks them)."""
+        it (a log that lacks them). ``world``: a logged episode's (``replay.world.LoggedWorld``), laid out on
+        the seed's job: its target's start, its obstacle's path, its arm's start; its start event says where
+        they came from, and a real one's says ``real_world`` as the live one did (the twin lays the fixture out
+        where it first sees the target)."""
         if session_start is not None:
             self.start_ns = session_ns(session_start)
         elif self.state is not None:
             self.start_ns = session_clock(self.start_ns, self.state.time)
         self.episode, self.done, self._last = episode, False, last
         self.state = self.cell.reset(seed)
+        if world is not None:
+            self.state = self.cell.enter_world(world.target_matrix, world.obstacle, np.asarray(world.arm, float))
         self._q_target, self._gripper_open = self.state.qpos.copy(), True
         self.outcome = EpisodeOutcome.EPISODE_OUTCOME_UNSPECIFIED
         if self.config.camera and self.config.render:
@@ -151,22 +156,26 @@ class PlantCore:
 
             noise = DepthNoise() if self.config.depth_noise else None
             self._camera = SapienCameraSource(self.cell, noise=noise, seed=seed + 7919)
-        world = {"task": self.config.task, "seed": int(seed), "obstacle": self.config.obstacle,
+        world_record = {"task": self.config.task, "seed": int(seed), "obstacle": self.config.obstacle,
                  "motion": self.config.motion, "max_steps": self.config.max_steps,
-                 "obstacle_motion": _jsonable(asdict(self.cell.motion)) if self.cell.motion is not None else None,
+                 "obstacle_motion": (_jsonable(asdict(self.cell.motion)) if self.cell.motion is not None and world is None
+                                     else None),
                  "target_pose": self.state.target_pose.tolist(), "goal_position": self.state.goal_position.tolist(),
                  "target_label": self.cell.task.target_label}
+        if world is not None:
+            world_record["logged"] = world.describe()
         self._foreign = None
         if self.config.foreign is not None:
             xy = foreign_place(seed, self.state.target_pose[:2, 3], self.state.goal_position)
             entity = add_foreign_object(self.cell, self.config.foreign, xy, collision=True)
             self._foreign = (entity, entity.pose)
-            world["foreign"] = {"kind": self.config.foreign, "position": [float(v) for v in entity.pose.p],
+            world_record["foreign"] = {"kind": self.config.foreign, "position": [float(v) for v in entity.pose.p],
                                 "steps": [int(v) for v in self.config.foreign_steps]}
             self._place_foreign(self.state.step)
         n = self.seq.next("episode")
         event = EpisodeEvent(header=header(n, self.state.time, episode), start=True, task=self.config.task, seed=seed,
-                             world_json=json.dumps(world, sort_keys=True), session_start=self.session_start)
+                             world_json=json.dumps(world_record, sort_keys=True), session_start=self.session_start,
+                             real_world=world is not None and world.real)
         return [Output("episode", event, n), *self._observe(executed=None)]
 
     def step(self, command: RobotCommand | None, command_sequence: int = 0) -> list[Output]:

@@ -1,11 +1,14 @@
 """The twin core: a second SAPIEN cell that knows the cell's layout (the job: fixture bases, the place
 area, as a real twin knows them from CAD) and takes everything that moves from its inputs: the arm
 from the robot state, the target and the obstacle from the detections (perception's, or the plant's
-true poses with ``--ground-truth``). Never from the plant's own state. It computes D_ro, D_gt, D_gp and
-the stage, and says how old its view is. The obstacle's last sighting is carried forward to the robot
+true poses with ``--ground-truth``) of the episode's own frames. Never from the plant's own state. A real
+world has no seed: its fixture (the drawer's cabinet, the switch's and the button's bases, the push's
+start) is laid out where its target is first seen, at rest. It computes D_ro, D_gt, D_gp and the stage,
+and says how old its view is. The obstacle's last sighting is carried forward to the robot
 state's time at the velocity of its last two sightings (perception lags a frame or two behind the
 arm: at 10 cm/s that is more than a centimetre). A grabbed part that the fingers hide moves with the gripper,
-as a twin attaches what its robot holds; with the gripper at the part, a perceived pose that jumps is a
+as a twin attaches what its robot holds; a touched one they hide is where they prove it (a button
+pressed is below the fingertips); with the gripper at the part, a perceived pose that jumps is a
 view of the part behind the fingers, not a move, and is not taken.
 
 Its scene for viewers is stamped on the session clock: the robot state's cell time plus the episode's
@@ -88,6 +91,7 @@ class TwinCore:
         self._obstacle_velocity = np.zeros(3)
         self._target_label = ""
         self._start_ns = 0  # the episode's start on the session clock
+        self._located = True
 
     def key(self, suffix: str) -> str:
         return topic_key(self.config.cell, suffix)
@@ -100,6 +104,7 @@ class TwinCore:
         self.episode = episode
         self._start_ns = session_ns(event.session_start)
         self.cell.reset(int(event.seed))
+        self._located = not event.real_world  # a real world's fixture is laid out where its target is first seen
         self._target_label = world.get("target_label") or self.cell.task.target_label
         self._target = self._obstacle = self._obstacle_seen = None
         self._obstacle_seen_at: float | None = None
@@ -120,6 +125,11 @@ class TwinCore:
         viewers. Run it to the end: the scene's sequence numbers count on it."""
         (r, r_seq) = robot
         t = r.header.stamp
+        # Sightings from another episode show another world (a real cell's last one, before its parts were reset).
+        if detections is not None and detections[0].header.episode != self.episode:
+            detections = None
+        if obstacle is not None and obstacle[0].header.episode != self.episode:
+            obstacle = None
         inputs = [(self.key("robot/state"), r_seq)]
         target_seen = obstacle_seen = halt = False
         halt_reason = ""
@@ -134,6 +144,9 @@ class TwinCore:
                     target_seen = True
                     pose = from_matrix(det.pose)
                     if self._believe(pose, tcp, carried):
+                        if not self._located:
+                            self.cell.locate(pose)
+                            self._located = True
                         self._target = pose
                 elif obstacle is None and not obstacle_seen:
                     obstacle_seen = self._sight_obstacle(det, d.header.stamp)
@@ -149,6 +162,10 @@ class TwinCore:
         if carried and (self.config.source != "truth" or not target_seen):
             # The part in the gripper is hidden by the fingers: it moves with the gripper.
             self._target = tcp @ self._held
+        elif not target_seen and self._target is not None:
+            # A touched part the fingers hide is where they prove it is (a pressed button is below them).
+            proved = self.cell.task.touched_pose(tcp, self._target)
+            self._target = proved if proved is not None else self._target
         if self._obstacle_seen is not None:
             # Where the obstacle is now: the last sighting carried forward at its measured velocity.
             ahead = min(max(t - self._obstacle_seen_at, 0.0), MAX_PREDICTION) if self.config.predict else 0.0

@@ -83,8 +83,11 @@ def robot_config(settings: SessionSettings):
 
 
 def driver_config(settings: SessionSettings):
-    """The JAKA driver's configuration for the session's robot (its address; the driver's own limits)."""
+    """The JAKA driver's configuration for the session's robot (its address; the driver's own limits). Each
+    episode starts with the arm at home, where the planner's policies start theirs."""
     from capture.robots.jaka.driver import DriverConfig
+    from planning import zu3
 
     _, host, port, state = robot_address(settings.robot)
-    return DriverConfig(host=host, command_port=port, state_port=state, watchdog=settings.watchdog)
+    return DriverConfig(host=host, command_port=port, state_port=state, watchdog=settings.watchdog,
+                        home=tuple(map(float, zu3.HOME_Q)))

@@ -81,7 +81,8 @@ def _episode(ctx: NodeContext, core: RobotCore, sub, camera: _Frames, episode: i
     try:
         driver.start()
     except JakaDriverError as error:
-        outcome = "connection_lost" if isinstance(error, JakaConnectionError) else "controller_error"
+        outcome = "connection_lost" if isinstance(error, JakaConnectionError) else getattr(error, "outcome",
+                                                                                           "controller_error")
         log(ctx.name, f"episode {episode}: the robot did not start ({error}); the session ends")
         ctx.publish(core.start_episode(episode, time.time_ns(), last))
         ctx.publish([core.safety_event(outcome, str(error)), core.end_event(core.judge(outcome, False))])

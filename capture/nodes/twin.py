@@ -70,7 +70,9 @@ def main(ctx: NodeContext) -> None:
                 det = by_camera.get(wanted) if wanted else None
                 if fast:
                     obstacle = obstacles.get(wanted) if wanted else None
-                    newest = max((c for c in by_camera if c <= wanted), default=0)
+                    # The newest whole detections of this episode: the last episode's show its world, not this one's.
+                    newest = max((c for c in by_camera if c <= wanted and by_camera[c][0].header.episode == episode),
+                                 default=0)
                     det = by_camera[newest] if newest else None
             awaited = obstacle if fast else det  # what the state waits for: its frame's obstacle, or detections
             if awaited is None and wanted and time.monotonic() - since < wait:

@@ -301,6 +301,66 @@ def test_twin_does_not_take_a_target_that_jumps_behind_the_fingers():
     assert from_matrix(state.target_pose)[0, 3] == pytest.approx(jumped[0, 3], abs=1e-3)
 
 
+def test_a_real_worlds_twin_lays_its_fixture_out_where_the_target_is_first_seen_in_its_episode():
+    """A real cell's start event has no seed: the twin's drawer is where this episode's first sighting puts it, and
+    a sighting the last episode made (of the last world) is not taken."""
+    import json
+
+    from capture.cores.convert import header
+    from capture.messages import Detection, Detections, EpisodeEvent, RobotState
+
+    plant = PlantCore(PlantConfig(task="drawer_open", obstacle=None, camera=False))
+    plant.start_episode(0, 9)
+    handle, grasp = plant.state.target_pose, plant.cell.task.grasp_pose()
+    twin = TwinCore(TwinConfig(task="drawer_open", obstacle=None, distance_noise=0.0))
+
+    def start(episode):
+        return EpisodeEvent(header=header(episode + 1, 0.0, episode), start=True, task="drawer_open", real_world=True,
+                            world_json=json.dumps({"world": "real", "task": "drawer_open"}))
+
+    def seen(pose, episode, t):
+        return Detections(header=header(1, t, episode), detections=[
+            Detection(label="drawer_handle", kind="target", pose=matrix(pose), score=0.9)])
+
+    robot = RobotState(header=header(1, 0.1, 1), joint_positions=plant.state.qpos.tolist(), gripper_width=0.05,
+                       gripper_open=True)
+    twin.start_episode(start(1), 1)
+    elsewhere = handle.copy()
+    elsewhere[:2, 3] += (-0.05, 0.2)  # the last episode's drawer, pulled open, somewhere else
+    state = twin.update((robot, 1), (seen(elsewhere, 0, 0.05), 7))[0].message
+    assert not state.target_seen and [i.topic.split("/", 2)[2] for i in state.header.inputs] == ["robot/state"]
+    state = twin.update((robot, 2), (seen(handle, 1, 0.1), 8))[0].message
+    assert state.target_seen
+    assert np.allclose(from_matrix(state.grasp_pose), grasp, atol=1e-5)
+    assert state.d_gp == pytest.approx(plant.state.d_gp, abs=1e-4) and not state.task_done
+
+
+def test_the_twin_takes_a_button_the_fingers_hide_as_pressed_as_they_prove():
+    from capture.cores.convert import header
+    from capture.messages import Detection, Detections, RobotState
+    from planning.kinematics import ik_tcp_nearest
+    from planning.transforms import down_pose
+    from twin.tasks import FINGERTIP_BELOW_TCP
+
+    plant = PlantCore(PlantConfig(task="button_press", obstacle=None, camera=False))
+    twin = TwinCore(TwinConfig(task="button_press", obstacle=None, distance_noise=0.0))
+    out = plant.start_episode(0, 4)
+    twin.start_episode(out[0].message, 0)
+    button = plant.state.target_pose
+
+    def robot_at(fingertip_z, t):
+        tcp = down_pose(button[:3, 3] + np.array([0.0, 0.0, fingertip_z - button[2, 3] + FINGERTIP_BELOW_TCP]))
+        q = ik_tcp_nearest(tcp, plant.state.qpos).q
+        return RobotState(header=header(1, t, 0), joint_positions=q.tolist(), gripper_width=0.0, gripper_open=False)
+
+    seen = Detections(header=header(1, 0.1, 0), detections=[Detection(label="button", kind="target",
+                                                                       pose=matrix(button), score=0.9)])
+    assert not twin.update((robot_at(button[2, 3] + 0.05, 0.1), 1), (seen, 1))[0].message.task_done
+    state = twin.update((robot_at(button[2, 3] - 0.005, 0.2), 2), None)[0].message  # 5 mm: not enough
+    assert not state.task_done and from_matrix(state.target_pose)[2, 3] == pytest.approx(button[2, 3] - 0.005, abs=1e-4)
+    assert twin.update((robot_at(button[2, 3] - 0.009, 0.3), 3), None)[0].message.task_done
+
+
 def test_a_robot_state_rests_on_the_frame_lag_frames_before_the_newest():
     from capture.cores.twin_update import RestingFrame
 

@@ -209,3 +209,27 @@ def test_startup_refuses_a_controller_in_emergency_stop(cell):
     with pytest.raises(JakaStartupError, match="emergency stop"):
         driver(e)
     assert not [c for _, _, c in e.received if c["cmdName"] in ("power_on", "servo_move")]
+
+
+def test_startup_moves_the_arm_home_with_a_joint_move_before_servo_mode(cell):
+    emulator, driver = cell
+    e = emulator()
+    d, _ = driver(e)
+    q0 = np.asarray(d.latest_state().state.joints_rad)
+    away = np.array([0.3, -0.2, 0.25, 0.15, -0.2, 0.3])
+    assert _move(d, q0, away, 20) == 20
+    d.close()
+    time.sleep(0.1)
+    assert np.abs(e.joints() - zu3.HOME_Q).max() > 0.2
+    before = len(e.received)
+    d, events = driver(e, home=tuple(zu3.HOME_Q))
+    names = [c["cmdName"] for _, _, c in list(e.received)[before:]]
+    assert names[:4] == ["power_on", "enable_robot", "joint_move", "servo_move"]
+    assert np.abs(np.asarray(d.latest_state().state.joints_rad) - zu3.HOME_Q).max() <= 0.002
+    assert np.abs(e.joints() - zu3.HOME_Q).max() <= 0.002 and events == []
+    d.close()
+    before = len(e.received)
+    d, _ = driver(e, home=tuple(zu3.HOME_Q))  # already home: no move
+    assert "joint_move" not in [c["cmdName"] for _, _, c in list(e.received)[before:]]
+    with pytest.raises(Exception, match="outside the joint limits"):
+        DriverConfig(home=tuple(zu3.UPPER + 0.1))

@@ -40,6 +40,30 @@ def test_a_capped_motion_limits_each_step_from_the_last_command_too():
     assert np.all(np.abs(q2 - q1) <= step + 1e-12)
 
 
+def test_a_capped_step_keeps_the_tcp_on_its_line_where_a_clip_per_joint_bends_it():
+    """A fast descent onto a part (3.7 cm in one step, as D_S asks) under the JAKA cap: the capped command's TCP
+    stays within a millimetre of the line to the goal; clipping each joint on its own leaves it centimetres off."""
+    from planning.control import limit_joint_step
+    from planning.kinematics import ik_tcp_nearest
+    from planning.transforms import down_pose
+
+    q0 = ik_tcp_nearest(down_pose(np.array([0.43, 0.04, 0.10])), zu3.HOME_Q).q
+    start = kinematics.tcp_pose(q0)[:3, 3]
+    goal = down_pose(start + np.array([0.0, 0.0, -0.037]))
+    q_goal = ik_tcp_nearest(goal, q0).q
+    cap = max_joint_step(PLANNER_JOINT_SPEED_CAP)
+    assert np.any(np.abs(q_goal - q0) > cap)  # the cap binds
+
+    def off_line(q):
+        p = kinematics.tcp_pose(q)[:3, 3] - start
+        axis = (goal[:3, 3] - start) / np.linalg.norm(goal[:3, 3] - start)
+        return float(np.linalg.norm(p - axis * (p @ axis)))
+
+    capped = JointMotion(speed_cap=PLANNER_JOINT_SPEED_CAP).command(goal, q0, tcp_z=0.05)
+    assert np.all(np.abs(capped - q0) <= cap + 1e-12) and off_line(capped) < 0.001
+    assert off_line(limit_joint_step(q_goal, q0, cap)) > 3 * off_line(capped)
+
+
 def test_the_cap_is_checked_and_generated_as_a_cli_option():
     with pytest.raises(ConfigError, match="joint_speed_cap"):
         PlannerParams(joint_speed_cap=-1.0)

@@ -50,7 +50,7 @@ def _driver(e: JakaEmulator) -> JakaDriver:
     return JakaDriver(DriverConfig(command_port=e.command_port, state_port=e.state_port, state_timeout=0.5)).start()
 
 
-def test_the_emulator_lays_out_a_new_world_each_time_servo_mode_is_entered_and_the_arm_stays():
+def test_the_emulator_lays_out_a_new_world_each_time_servo_mode_is_entered_and_parks_the_plate_between():
     e = JakaEmulator(EmulatorConfig(command_port=free_port(), state_port=free_port(), camera=False,
                                     state_period=0.008, seed=5)).start()
     try:
@@ -64,6 +64,11 @@ def test_the_emulator_lays_out_a_new_world_each_time_servo_mode_is_entered_and_t
         d.close()
         moved = e.joints().copy()
         time.sleep(0.1)
+        # Between episodes the plate waits still at the rail's end farther from the TCP.
+        parked = np.asarray(e.cell.obstacle.pose.p, float)
+        time.sleep(0.1)
+        assert abs(parked[1]) == pytest.approx(0.40, abs=1e-3)
+        assert np.allclose(np.asarray(e.cell.obstacle.pose.p, float), parked, atol=1e-6)
         d = _driver(e)  # the next episode: servo_move 1 again
         time.sleep(0.1)
         target2 = e.cell.state().target_pose.copy()

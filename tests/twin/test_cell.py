@@ -143,6 +143,47 @@ def test_each_task_starts_unsolved_in_the_target_region(task):
         assert 0.33 <= x <= 0.47 and -0.22 <= y <= 0.22
 
 
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_locate_lays_a_fixture_out_around_its_target_as_first_seen(task):
+    """A twin of a real cell (no seed) laid out from one sighting of the target at rest has the world's grasp and
+    goal: the fixture's base moves with it, the job (pick_place's place area) stays the twin's own."""
+    world, twin = Cell(CellConfig(task=task, obstacle=None)), Cell(CellConfig(task=task, obstacle=None))
+    for seed in (3, 11):
+        world.reset(seed)
+        twin.reset(0)
+        far = np.linalg.norm(twin.task.grasp_pose()[:3, 3] - world.task.grasp_pose()[:3, 3])
+        assert far > 0.01  # seed 0's layout is not the world's
+        twin.locate(world.task.target_pose())
+        assert np.allclose(twin.task.grasp_pose(), world.task.grasp_pose(), atol=1e-5)
+        assert not twin.task.success()
+        if task != "pick_place":
+            assert twin.task.progress() == pytest.approx(world.task.progress(), abs=1e-5)
+            assert np.allclose(twin.task.goal_position(), world.task.goal_position(), atol=1e-5)
+    with pytest.raises(ConfigError, match="4x4"):
+        twin.locate(np.eye(3))
+
+
+def test_a_hidden_button_is_no_higher_than_the_fingertips_over_its_cap():
+    from planning.transforms import down_pose
+    from twin.tasks import FINGERTIP_BELOW_TCP, ButtonPress
+
+    cell = Cell(CellConfig(task="button_press", obstacle=None))
+    cell.reset(4)
+    button, target = cell.task, cell.task.target_pose()
+    top = button.top.copy()
+
+    def tcp(dx, fingertip_z):
+        return down_pose(top + np.array([dx, 0.0, fingertip_z - top[2] + FINGERTIP_BELOW_TCP]), 0.0)
+
+    pressed = button.touched_pose(tcp(0.005, top[2] - 0.009), target)
+    assert pressed[2, 3] == pytest.approx(top[2] - 0.009) and np.allclose(pressed[:2, 3], target[:2, 3])
+    deepest = button.touched_pose(tcp(0.0, top[2] - 0.05), target)
+    assert deepest[2, 3] == pytest.approx(ButtonPress.TOP_Z - ButtonPress.TRAVEL)
+    assert button.touched_pose(tcp(0.0, top[2] + 0.002), target) is None  # above the cap: proves nothing
+    assert button.touched_pose(tcp(ButtonPress.CAP_RADIUS + 0.003, top[2] - 0.009), target) is None  # beside it
+    assert Cell(CellConfig(task="cube_push", obstacle=None)).task.touched_pose(tcp(0, 0), target) is None
+
+
 def test_unknown_names_list_the_valid_ones():
     with pytest.raises(UnknownNameError, match="pick_place"):
         CellConfig(task="pick")

@@ -1,6 +1,7 @@
 """``twincell datasets``: the catalog over a folder of logs, and the golden episodes.
 
     twincell datasets list --where task=pick_place
+    twincell datasets list runs/ --scan          # read every record of every log, not their summaries
     twincell datasets bless datasets --only collision
 """
 
@@ -25,6 +26,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     d.add_argument("dir", nargs="?", default="datasets")
     d.add_argument("--where", action="append", default=[], metavar="FIELD=VALUE",
                    help="filter, e.g. task=pick_place outcome=collision (repeatable)")
+    d.add_argument("--scan", action="store_true",
+                   help="read every record of every log and check every chunk, not the logs' summaries and the chunks "
+                        "that hold their episode events (the same rows for intact logs; finds damage in any chunk)")
     d.add_argument("--json", action="store_true")
     d = dsub.add_parser("show", help=HELP)
     d.add_argument("name", help="a log in the folder (file name or path)")
@@ -50,7 +54,7 @@ def _print_rows(rows: list[dict]) -> None:
 # -- the verb ----------------------------------------------------------------------------------------------
 def run(args: argparse.Namespace) -> int:
     if args.action == "list":
-        rows = filter_rows(catalog(args.dir, progress=not args.json), args.where)
+        rows = filter_rows(catalog(args.dir, progress=not args.json, scan=args.scan), args.where)
         if args.json:
             print(json.dumps(rows))
         elif rows:

@@ -1,6 +1,10 @@
 """``twincell info``: what a log holds: channels, counts, duration, metadata, the machine, episodes.
 
     twincell info datasets/pick_place.mcap --json
+    twincell info run.mcap --scan          # read every record and check every chunk's CRC
+
+An intact log is read through its MCAP summary and indexes; one without a usable summary (a killed
+recorder's) is read record by record, and says where it is damaged (``replay/info.py``).
 """
 
 from __future__ import annotations
@@ -16,6 +20,9 @@ HELP = "what a log holds: channels, counts, duration, metadata, episodes"
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("info", help=HELP)
     p.add_argument("log", type=log_file)
+    p.add_argument("--scan", action="store_true",
+                   help="read every record and check every chunk, not only the summary, its indexes and the chunks "
+                        "that hold the episode events (the same answer for an intact log; finds damage in any chunk)")
     p.add_argument("--json", action="store_true")
     return p
 
@@ -23,7 +30,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from replay.info import log_info
 
-    info = log_info(args.log, progress=not args.json)
+    info = log_info(args.log, progress=not args.json, scan=args.scan)
     if args.json:
         print(json.dumps(info))
         return 0

@@ -9,6 +9,8 @@ Examples::
     twincell tune --replay runs/tune.journal --trial 9 --json  # re-train, re-evaluate, compare
     twincell tune --show runs/tune.journal --report runs/tune_report    # a stored study: table, plots
     twincell tune --ray 127.0.0.1:6379 --cpus-per-trial 1 --storage runs/tune_ray.journal
+    twincell tune --worlds runs/recorded/ --held-out 0.25 --storage runs/worlds.journal --report runs/worlds
+    twincell tune --worlds runs/recorded/ --where task=pick_place --ray 127.0.0.1:6379   # episodes on Ray
 
 The study lives in an append-only Optuna journal file (``--storage``); running the same command again
 resumes it, and a file that holds a study with other options is refused. ``--json`` prints
@@ -36,10 +38,53 @@ def _config(args: argparse.Namespace):
             raise UnknownNameError("task", t, (*TASK_NAMES, "all"))
     if args.trials < 1:
         raise ConfigError(f"--trials must be at least 1, got {args.trials}")
+    worlds, extra = (), {}
+    if args.worlds:
+        worlds, tasks, extra = _recorded_worlds(args)
+    elif args.where or args.held_out or args.compare or args.policy:
+        raise ConfigError("--where, --held-out, --compare and --policy go with --worlds DIR")
     return TuneConfig(tasks=tuple(tasks), space=SearchSpace.parse(args.range or []),
                       weights=Weights.parse(args.weights) if args.weights else Weights(), trials=args.trials,
                       steps=args.steps_per_trial, short_steps=args.short_steps, eta=args.eta, episodes=args.episodes,
-                      seed=args.seed, obstacle=args.obstacle, motion=args.motion)
+                      seed=args.seed, obstacle=args.obstacle, motion=args.motion, worlds=tuple(worlds), **extra)
+
+
+def _recorded_worlds(args: argparse.Namespace):
+    """The study's recorded worlds (those that can be rebuilt, prepared in this process), their tasks, and the
+    held-out ones (kept on ``args`` for after the study)."""
+    import sys
+
+    from learn.tune_worlds import _WORLDS, prepare, select_worlds, split_held_out
+
+    study, held = split_held_out(select_worlds(args.worlds, args.where or []), args.held_out)
+    kept, problems = prepare(study, args.policy)
+    for line in problems:
+        print(f"twincell tune: {line}; left out", file=sys.stderr)
+    if not kept:
+        from twincell.errors import ConfigError
+
+        raise ConfigError(f"--worlds {args.worlds}: none of the {len(study)} episodes' worlds can be rebuilt")
+    args.held_out_worlds = held
+    tasks = sorted({_WORLDS[r][0].task for r in kept})
+    return kept, tasks, {"policy": args.policy}
+
+
+def _compare_candidates(args: argparse.Namespace, best: dict | None) -> dict[str, dict]:
+    from learn.tune_worlds import PAPER_PARAMS
+    from twincell.errors import ConfigError
+
+    out = {}
+    if best:
+        out["recorded worlds (this study's best)"] = dict(best["params"])
+    for text in args.compare or []:
+        name, _, values = text.partition("=")
+        try:
+            d_t, d_f, d_s = (float(v) for v in values.split(","))
+        except ValueError:
+            raise ConfigError(f"--compare takes NAME=D_T,D_F,D_S (three numbers), got {text!r}") from None
+        out[name] = {"D_T": d_t, "D_F": d_f, "D_S": d_s}
+    out["paper (§4.2.1)"] = dict(PAPER_PARAMS)
+    return out
 
 
 def _print_record(record: dict) -> None:
@@ -55,6 +100,11 @@ def _print_record(record: dict) -> None:
 
 
 def _print_summary(summary: dict) -> None:
+    for name, row in (summary.get("held_out") or {}).items():
+        p = row["params"]
+        print(f"held out ({row['episodes']} episodes), {name}: D_T {p['D_T']:.3f}  D_F {p['D_F']:.3f}  D_S "
+              f"{p['D_S']:.4f}  success {row['success_rate']:.1%}  overtime {row['overtime_rate']:.1%}  collision "
+              f"{row['collision_rate']:.1%}  Y_BO {row['value']:+.4f}")
     best = summary["best"]
     print(f"{summary['evaluations']} evaluations, converged: {summary['converged']}, "
           f"{summary['train_steps']:,} training cell steps")
@@ -72,7 +122,18 @@ def run(args: argparse.Namespace) -> int:
     if args.replay:
         if args.trial is None:
             raise ConfigError("--replay STUDY needs --trial K (the iteration to re-run)")
-        result = replay_trial(args.replay, args.trial)
+        from learn.tune import config_of_study
+
+        stored = config_of_study(args.replay)
+        trial_fn = None
+        if stored.worlds:  # a study on recorded worlds re-runs them, it trains nothing
+            from functools import partial
+
+            from learn.tune_worlds import evaluate_on_worlds, prepare
+
+            prepare(stored.worlds, stored.policy)
+            trial_fn = partial(evaluate_on_worlds, jobs=args.jobs, ray_address=args.ray)
+        result = replay_trial(args.replay, args.trial, **({"trial_fn": trial_fn} if trial_fn else {}))
         if args.json:
             print(json.dumps(result))
         else:
@@ -94,7 +155,24 @@ def run(args: argparse.Namespace) -> int:
         return 0
     config = _config(args)
     progress = None if args.json else _print_record
-    if args.ray:
+    if config.worlds:
+        from functools import partial
+
+        from learn.tune_worlds import compare_on_worlds, evaluate_on_worlds, prepare
+
+        trial_fn = partial(evaluate_on_worlds, jobs=args.jobs, ray_address=args.ray)  # --ray: a trial's episodes
+        summary = tune(config, args.storage, trial_fn=trial_fn, progress=progress, bars=not args.json)
+        if args.held_out_worlds:
+            held, problems = prepare(args.held_out_worlds, config.policy)
+            summary["held_out"] = compare_on_worlds(held, _compare_candidates(args, summary["best"]),
+                                                    config.task_zone or None, config.policy, args.jobs, args.ray,
+                                                    progress=not args.json)
+            from learn.tune import y_bo
+
+            for row in summary["held_out"].values():
+                row["value"] = y_bo(row, config.weights)
+            summary["held_out_problems"] = problems
+    elif args.ray:
         from learn.tune_ray import tune_ray
 
         summary = tune_ray(config, args.ray, args.storage, cpus_per_trial=args.cpus_per_trial)
@@ -135,7 +213,21 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--weights", nargs=3, metavar=("W_SUCCESS", "W_OVERTIME", "W_COLLIDE"),
                    help="ω of Y_BO (default -1 0.5 5)")
     add_cell_options(p, seed=False)
-    p.add_argument("--ray", metavar="ADDRESS", help="run trials in parallel on the Ray cluster at ADDRESS")
+    p.add_argument("--worlds", metavar="DIR",
+                   help="tune on recorded worlds: re-run every finished episode of the logs in DIR (or one log) in its "
+                        "logged world with the shipped policies, no training (learn/tune_worlds.py)")
+    p.add_argument("--where", action="append", default=[], metavar="FIELD=VALUE",
+                   help="with --worlds: only the episodes that match, as in `datasets list` (repeatable)")
+    p.add_argument("--held-out", type=float, default=0.0, metavar="FRACTION",
+                   help="with --worlds: keep this share of the episodes out of the study, then compare the best, the "
+                        "paper's and --compare's parameters on them")
+    p.add_argument("--compare", action="append", default=[], metavar="NAME=D_T,D_F,D_S",
+                   help="with --held-out: another parameter set to compare (e.g. a training study's best)")
+    p.add_argument("--policy", metavar="FILE", help="with --worlds and one task: this policy instead of the shipped one")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="with --worlds: local processes a trial's episodes run in (default: the CPUs)")
+    p.add_argument("--ray", metavar="ADDRESS", help="run trials in parallel on the Ray cluster at ADDRESS (with "
+                                                    "--worlds: a trial's episodes)")
     p.add_argument("--cpus-per-trial", type=float, default=1, help="CPUs each Ray trial declares (default 1)")
     p.add_argument("--replay", metavar="STUDY", help="re-run one logged iteration of STUDY (with --trial)")
     p.add_argument("--trial", type=int, help="the iteration to re-run with --replay")

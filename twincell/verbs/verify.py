@@ -2,6 +2,13 @@
 
     twincell verify datasets/pick_place.mcap --json
     twincell verify run.mcap --cores planner --set D_T=0.2      # a divergence is expected
+    twincell verify datasets/                                   # every log of a folder, on the local cores
+    twincell verify runs/ --where task=pick_place --jobs 4      # a catalog query (`datasets list`'s filters)
+    twincell verify runs/ --ray 10.0.0.5:6379 --json            # on a Ray cluster
+
+Over a folder it prints one line per log and a summary, and exits 1 when any log diverged (or is damaged),
+else 2 when any could not be verified (not a session log, not MCAP: its line says why), else 3 when any
+is only equivalent (``--tolerance``), else 0.
 """
 
 from __future__ import annotations
@@ -9,25 +16,40 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
+from pathlib import Path
 
 from replay.changes import parse_changes
-from replay.verify import EXIT_CODES, VerifyReport, verify
-from twincell.verbs.options import log_file
+from replay.verify import EXIT_CODES, VerifyReport, batch_summary, batch_verdict, verify, verify_logs
+from twincell.errors import ConfigError
+from twincell.verbs.options import positive
 
-HELP = "re-run the cores on a log's inputs and compare every output byte for byte"
+HELP = "re-run the cores on a log's inputs (or every log of a folder) and compare every output byte for byte"
+
+
+def _log_or_folder(value: str) -> str:
+    if not Path(value).exists():
+        raise argparse.ArgumentTypeError(f"{value}: no such log file or folder")
+    return value
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("verify", help=HELP)
-    p.add_argument("log", type=log_file)
+    p.add_argument("log", type=_log_or_folder, help="a log, or a folder of logs (its .mcap files)")
     p.add_argument("--cores", default="perception,twin,planner,plant",
                    help="which cores to re-run, comma-separated (default: all; perception needs the images)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="re-run with a changed planner parameter (D_T, D_S, task_zone) or policy: a divergence is "
                         "expected")
     p.add_argument("--workers", type=int, default=None,
-                   help="processes to re-run the cores in, one core each (default: the CPUs; 1: all in this process, "
-                        "as under an emulator)")
+                   help="one log: processes to re-run its cores in, the plant's episodes split over them (default: "
+                        "the CPUs; 1: all in this process, as under an emulator)")
+    p.add_argument("--where", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a folder: only its logs with an episode that matches, as `datasets list --where` (repeatable)")
+    p.add_argument("--jobs", type=positive, default=None,
+                   help="a folder: logs verified at once, one process each (default: the CPUs)")
+    p.add_argument("--ray", metavar="ADDRESS", default=None,
+                   help="a folder: verify its logs on the Ray cluster at ADDRESS, one CPU each")
     p.add_argument("--tolerance", action="store_true",
                    help="for a machine that cannot give the same bits (another architecture): a message whose every "
                         "differing field is within replay/tolerance.py's table is equivalent. Exit 0 identical, "
@@ -38,7 +60,13 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     cores = tuple(c.strip() for c in args.cores.split(",") if c.strip())
-    report = verify(args.log, cores, parse_changes(args.set), progress=not args.json, workers=args.workers,
+    changes = parse_changes(args.set)
+    if Path(args.log).is_dir():
+        return _run_folder(args, cores, changes)
+    for flag, value in (("--where", args.where), ("--jobs", args.jobs), ("--ray", args.ray)):
+        if value:
+            raise ConfigError(f"{flag} is for a folder of logs; {args.log} is one log")
+    report = verify(args.log, cores, changes, progress=not args.json, workers=args.workers,
                     tolerant=args.tolerance)
     for warning in report.warnings:
         print(f"twincell verify: {warning}", file=sys.stderr)
@@ -47,6 +75,58 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(_summary(report))
     return EXIT_CODES.get(report.verdict, 1)
+
+
+def _run_folder(args: argparse.Namespace, cores: tuple[str, ...], changes: dict) -> int:
+    from replay.fleet import default_jobs, select_logs
+
+    if args.workers is not None:
+        raise ConfigError("--workers splits one log's re-run; over a folder each log runs in one process: "
+                          "use --jobs for how many at once")
+    paths = select_logs(args.log, args.where)
+    if not paths:
+        raise ConfigError(f"no logs in {args.log}" + (" match " + " and ".join(args.where) if args.where else ""))
+
+    from tqdm import tqdm  # its write keeps the progress bar below the lines
+
+    def line(i: int, result) -> None:
+        if not args.json:
+            tqdm.write(_log_line(result))
+
+    began = time.perf_counter()
+    results = verify_logs(paths, cores, changes, tolerant=args.tolerance, jobs=args.jobs, ray_address=args.ray,
+                          progress=not args.json, on_result=line)
+    summary = batch_summary(results, time.perf_counter() - began)
+    summary.update(jobs=None if args.ray else min(args.jobs or default_jobs(), len(paths)), ray=args.ray)
+    warnings = dict.fromkeys(w for r in results if r.ok for w in r.value.warnings)  # once each, in order
+    for warning in warnings:
+        print(f"twincell verify: {warning}", file=sys.stderr)
+    if args.json:
+        logs = [r.value.to_dict() if r.ok else {"log": r.path, "verdict": batch_verdict(r), "error": r.error}
+                for r in results]
+        print(json.dumps({"logs": logs, "summary": summary}))
+    else:
+        print(_batch_line(summary))
+    return summary["exit"]
+
+
+def _log_line(result) -> str:
+    """One line for one log of a batch."""
+    if not result.ok:
+        error = result.error.removeprefix(f"{result.path}: ")
+        return f"{result.path}: cannot verify: {error}" + (" (a bug: please report it)" if result.unexpected else "")
+    report = result.value
+    head = _summary(report).splitlines()[0]
+    damage = [w.removeprefix(f"{report.log}: ") for w in report.warnings if w.startswith(f"{report.log}: damaged at byte")]
+    return f"{head} ({damage[0]})" if damage else head
+
+
+def _batch_line(s: dict) -> str:
+    where = f"on Ray at {s['ray']}" if s["ray"] else f"{s['jobs']} process{'es' if s['jobs'] != 1 else ''}"
+    parts = ", ".join(f"{s[v]} {v}" for v in ("identical", "equivalent", "diverged", "damaged", "empty", "unreadable",
+                                               "failed") if s[v] or v in ("identical", "diverged"))
+    rate = f", {s['logs_per_s']:.2f} logs/s" if s["logs_per_s"] else ""
+    return f"{s['logs']} logs verified in {s['seconds']:.1f} s ({where}{rate}): {parts}"
 
 
 def _summary(report: VerifyReport) -> str:

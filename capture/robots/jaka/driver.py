@@ -73,7 +73,13 @@ class JakaConnectionError(JakaDriverError):
 
 
 class JakaStartupError(JakaDriverError):
-    """The startup sequence (power_on, enable_robot, servo_move 1) was refused or did not take effect."""
+    """The startup sequence (power_on, enable_robot, the move home, servo_move 1) was refused or did not take
+    effect. ``outcome`` names the safety outcome when the controller stopped (a protective stop while homing);
+    otherwise controller_error."""
+
+    def __init__(self, message: str, outcome: str = "controller_error") -> None:
+        super().__init__(message)
+        self.outcome = outcome
 
 
 class DriverHalted(JakaDriverError):
@@ -109,6 +115,13 @@ class DriverConfig:
     upper: tuple[float, ...] = tuple(zu3.UPPER)
     velocity_limit: tuple[float, ...] = tuple(SERVO_SPEED_LIMIT)
     gripper: ToolDoGripperConfig = field(default_factory=ToolDoGripperConfig)
+    home: tuple[float, ...] | None = None
+    """Joints (rad) the arm is moved to by a controller-planned ``joint_move`` before servo mode, when it is more
+    than ``home_tolerance`` away: every run then starts where the planner's policies start theirs (None: from
+    wherever the arm is)."""
+    home_speed: float = 1.0         # rad/s of the move home (57 deg/s, a third of the servo limit)
+    home_accel: float = 2.0         # rad/s^2
+    home_tolerance: float = 0.002   # rad on every joint
     segment_end: str = "twin"
     """The velocity each segment ends with: "twin", (target - previous target) / period as ``Cell.step`` does (the
     twin's path; smooth when commands come back to back, an abrupt stop at the target when the next one is late);
@@ -118,7 +131,7 @@ class DriverConfig:
         if self.segment_end not in ("twin", "rest"):
             raise ConfigError(f"segment_end must be 'twin' or 'rest', got {self.segment_end!r}")
         for name in ("servo_cycle", "control_period", "watchdog", "state_timeout", "reply_timeout",
-                     "connect_timeout", "startup_timeout"):
+                     "connect_timeout", "startup_timeout", "home_speed", "home_accel", "home_tolerance"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"DriverConfig.{name} must be a positive number of seconds, got {value!r}")
@@ -129,6 +142,12 @@ class DriverConfig:
                 raise ConfigError(f"DriverConfig.{name} needs {P.N_JOINTS} values, got {getattr(self, name)!r}")
         if not np.all(np.asarray(self.lower) < np.asarray(self.upper)) or not np.all(np.asarray(self.velocity_limit) > 0):
             raise ConfigError("joint limits need lower < upper and speed limits > 0")
+        if self.home is not None:
+            home = np.asarray(self.home, float)
+            if home.shape != (P.N_JOINTS,) or not np.all(np.isfinite(home)):
+                raise ConfigError(f"DriverConfig.home needs {P.N_JOINTS} finite joint angles (rad), got {self.home!r}")
+            if np.any(home < np.asarray(self.lower)) or np.any(home > np.asarray(self.upper)):
+                raise ConfigError(f"DriverConfig.home {self.home!r} is outside the joint limits")
 
 
 @dataclass(frozen=True)
@@ -303,11 +322,42 @@ class JakaDriver:
             time.sleep(0.01)
         q = np.asarray(self._state.joints_rad, float)
         self._check_range(q, "the arm's start")
+        if c.home is not None:
+            q = self._home(q)
         now = time.monotonic()
         with self._lock:
             self._segment = Segment.hold(q, now)
             self._last_target, self._sent = q.copy(), q.copy()
         self._request(P.servo_move(True))
+
+    def _home(self, q: np.ndarray) -> np.ndarray:
+        """Move the arm home with the controller's own joint_move (not servo mode: the controller plans it) and
+        wait until the stream shows it there and in position; the joints it reached. A stop on the way ends the
+        start with its outcome; a move that does not arrive in twice its planned time, with controller_error."""
+        c = self.config
+        home = np.asarray(c.home, float)
+        if np.max(np.abs(q - home)) <= c.home_tolerance:
+            return q
+        distance = float(np.max(np.abs(q - home)))
+        planned = distance / c.home_speed + c.home_speed / c.home_accel
+        self._request(P.joint_move(home, c.home_speed, c.home_accel))
+        deadline = time.monotonic() + 2.0 * planned + 1.0
+        while True:
+            s = self._state
+            if s.emergency_stop or s.protective_stop:
+                raise JakaStartupError(
+                    f"the controller stopped the move home ({s.errcode} {s.errmsg!r}): "
+                    f"{'an emergency stop' if s.emergency_stop else 'a protective stop, a collision or a limit'}; "
+                    "check the cell, clear_error and enable before the next run",
+                    "emergency_stop" if s.emergency_stop else "protective_stop")
+            reached = np.asarray(s.joints_rad, float)
+            if s.inpos and np.max(np.abs(reached - home)) <= c.home_tolerance:
+                return reached
+            if time.monotonic() > deadline:
+                raise JakaStartupError(f"the arm did not reach home within {2.0 * planned + 1.0:.1f} s (planned "
+                                       f"{planned:.1f} s; {np.max(np.abs(reached - home)):.4f} rad away)")
+            self._state_event.clear()
+            self._state_event.wait(c.state_timeout)
 
     def _spawn(self, name: str, target) -> None:
         t = threading.Thread(target=self._guard, args=(target,), name=name, daemon=True)

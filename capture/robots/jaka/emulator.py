@@ -29,7 +29,7 @@ import socket
 import threading
 import time
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -205,7 +205,8 @@ def _world_cell_class():
                 self._set_targets(np.concatenate([q, [finger, finger]]))
                 self._substep += 1
                 if self.obstacle is not None:
-                    self._obstacle_body.set_kinematic_target(sapien.Pose(self.motion.position(self.time)))
+                    at = self.parked if self.parked is not None else self.motion.position(self.time)
+                    self._obstacle_body.set_kinematic_target(sapien.Pose(at))
                 self.task.pre_step()
                 self.scene.step()
                 if self.obstacle is not None:
@@ -228,8 +229,24 @@ def _world_cell_class():
                       if e.find_component_by_type(sapien.physx.PhysxRigidDynamicComponent) is not None]
             return {"arts": arts, "bodies": bodies, "time": self.time, "wall_ns": time.time_ns()}
 
+        parked: np.ndarray | None = None  # where the obstacle waits between episodes (None: on its motion)
+
+        def park(self) -> None:
+            """Between episodes the plate waits at the end of its rail farther from the TCP, as a cell's sequence
+            parks its actuator: the arm's move home then does not cross a plate still running its last episode."""
+            if self.obstacle is None:
+                return
+            from twin.obstacle import RAIL
+
+            p = np.asarray(self.obstacle.pose.p, float)
+            tcp_y = float(self.link_poses()["gripper_base"][1, 3])
+            _, low, high = RAIL["y"]
+            p[1] = low if abs(tcp_y - low) > abs(tcp_y - high) else high
+            self.parked = p
+
         def reset(self, seed: int):
             self._touching = False
+            self.parked = None
             return super().reset(seed)
 
     return WorldCell
@@ -812,8 +829,8 @@ class JakaEmulator:
                 ctl.servo, ctl.segment = False, None  # the connection is gone: the arm holds
 
     # -- the command port ------------------------------------------------------------------------------
-    def _accept_commands(self) -> None:
-        listener = self._listeners[0]
+    def _accept(self, listener: socket.socket, timeout: float, take: Callable[[socket.socket], None]) -> None:
+        """Accept clients on ``listener`` until stopped; each one (no Nagle, ``timeout`` s reads) to ``take``."""
         while not self._stop.is_set():
             try:
                 conn, _ = listener.accept()
@@ -822,13 +839,18 @@ class JakaEmulator:
             except OSError:
                 return
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            conn.settimeout(0.1)
+            conn.settimeout(timeout)
+            take(conn)
+
+    def _accept_commands(self) -> None:
+        def take(conn: socket.socket) -> None:
             with self._clients_lock:
                 old, self._cmd_client = self._cmd_client, conn  # one client; a later one replaces it [TCP]
             if old is not None:
                 _close(old)
-            self._spawn("jaka-cmd", self._serve_commands, conn)
-        # threads started here are joined by stop() through self._threads
+            self._spawn("jaka-cmd", self._serve_commands, conn)  # joined by stop() through self._threads
+
+        self._accept(self._listeners[0], 0.1, take)
 
     def _serve_commands(self, conn: socket.socket) -> None:
         decoder = P.StreamDecoder()
@@ -867,9 +889,12 @@ class JakaEmulator:
             now = self._cycles * self.config.servo_cycle
             self.received.append((now, arrived, obj))
             entering = obj.get("cmdName") == "servo_move" and obj.get("relFlag") == 1 and not self.ctl.servo
+            leaving = obj.get("cmdName") == "servo_move" and obj.get("relFlag") == 0 and self.ctl.servo
             reply = self.ctl.handle(obj, self.joints(), now)
             if entering and self.ctl.servo:
                 self._new_world(now)
+            elif leaving and not self.ctl.servo:
+                self.cell.park()  # an episode's end: the plate waits at its rail's end for the next world
             last = self._snapshot  # the flags change now; the joints with the next cycle
             self._snapshot = self.ctl.snapshot(last.time, np.asarray(last.joints), last.gripper_width)
             return reply
@@ -883,18 +908,11 @@ class JakaEmulator:
 
     # -- the state port ----------------------------------------------------------------------------------
     def _accept_state(self) -> None:
-        listener = self._listeners[1]
-        while not self._stop.is_set():
-            try:
-                conn, _ = listener.accept()
-            except (TimeoutError, socket.timeout):
-                continue
-            except OSError:
-                return
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            conn.settimeout(0.5)
+        def take(conn: socket.socket) -> None:
             with self._clients_lock:
                 self._state_clients.append(conn)
+
+        self._accept(self._listeners[1], 0.5, take)
 
     def _state_loop(self) -> None:
         period = self.config.state_period
