@@ -4,6 +4,8 @@ training: the worlds are what a lab's cell actually met (``replay.world``), the 
 (``replay.loop``), and the twin is fed by the re-simulated plant's true poses (perception would need the re-run's
 images rendered: slower by the camera, and tuned already by perception's own tests).
 
+The switch is each log's own (its task zone), unless the study names one (``TuneConfig.task_zone`` > 0).
+
 The episodes are named ``LOG#EPISODE``. ``select_worlds`` takes them from a folder of logs (or one log),
 filtered like ``datasets list`` (``--where task=pick_place``); ``split_held_out`` keeps a fixed share of them
 out of the study (by a hash of the name, so the split does not depend on the order or the machine) for
@@ -95,9 +97,9 @@ def _world(ref: str):
         for other in sorted(log.starts):
             try:
                 _WORLDS[f"{path}#{other}"] = (world_of(log, other), settings)
-            except WorldNotRebuilt as error:
+            except WorldNotRebuilt:
                 if other == episode:
-                    raise error
+                    raise
     return _WORLDS[ref]
 
 
