@@ -60,6 +60,13 @@ def log_file(value: str) -> str:
     return value
 
 
+def log_or_folder(value: str) -> str:
+    """A log, or a folder of logs (verify DIR, whatif DIR)."""
+    if not Path(value).exists():
+        raise argparse.ArgumentTypeError(f"{value}: no such log file or folder")
+    return value
+
+
 def zenoh_config_file(value: str) -> str:
     """An argparse type: an existing file (Zenoh itself checks what is in it when the bus is built)."""
     if not Path(value).expanduser().is_file():

@@ -22,20 +22,14 @@ from pathlib import Path
 from replay.changes import parse_changes
 from replay.verify import EXIT_CODES, VerifyReport, batch_summary, batch_verdict, verify, verify_logs
 from twincell.errors import ConfigError
-from twincell.verbs.options import positive
+from twincell.verbs.options import log_or_folder, positive
 
 HELP = "re-run the cores on a log's inputs (or every log of a folder) and compare every output byte for byte"
 
 
-def _log_or_folder(value: str) -> str:
-    if not Path(value).exists():
-        raise argparse.ArgumentTypeError(f"{value}: no such log file or folder")
-    return value
-
-
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("verify", help=HELP)
-    p.add_argument("log", type=_log_or_folder, help="a log, or a folder of logs (its .mcap files)")
+    p.add_argument("log", type=log_or_folder, help="a log, or a folder of logs (its .mcap files)")
     p.add_argument("--cores", default="perception,twin,planner,plant",
                    help="which cores to re-run, comma-separated (default: all; perception needs the images)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",

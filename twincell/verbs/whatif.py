@@ -21,20 +21,14 @@ from pathlib import Path
 from replay.changes import parse_changes
 from replay.whatif import WORLDS, whatif
 from twincell.errors import ConfigError
-from twincell.verbs.options import positive
+from twincell.verbs.options import log_or_folder, positive
 
 HELP = "re-run each logged episode's world with other planner parameters"
 
 
-def _log_or_folder(value: str) -> str:
-    if not Path(value).exists():
-        raise argparse.ArgumentTypeError(f"{value}: no such log file or folder")
-    return value
-
-
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("whatif", help=HELP)
-    p.add_argument("log", type=_log_or_folder, help="a log, or a folder of logs (its .mcap files)")
+    p.add_argument("log", type=log_or_folder, help="a log, or a folder of logs (its .mcap files)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="D_T=0.2, D_S=0.03, task_zone=0, mode=pure|adaptive|geometry (repeatable)")
     p.add_argument("--policy", help="another policy file")
