@@ -43,7 +43,7 @@ from twincell.errors import ConfigError, TwincellError, UnknownNameError, check_
 from twincell.spec import TASK_NAMES, CellSpec, PlannerParams
 
 __all__ = [
-    "PARAMS", "TUNE_FORMAT", "SearchSpace", "Weights", "TuneConfig", "TrialSpec", "StudyMismatch",
+    "PARAMS", "ZONE", "TUNE_FORMAT", "SearchSpace", "Weights", "TuneConfig", "TrialSpec", "StudyMismatch",
     "y_bo", "mean_metrics", "initial_design", "converged", "promote", "derived_seed", "within_of_best",
     "DeterministicGPSampler", "distributions", "train_and_evaluate", "open_study", "tune", "study_summary", "load_summary", "replay_trial",
 ]
@@ -51,6 +51,7 @@ __all__ = [
 TUNE_FORMAT = 1  # version of the study record kept in the journal's study attributes
 STUDY_NAME = "twincell-tune"
 PARAMS = ("D_T", "D_F", "D_S")
+ZONE = "task_zone"  # the optional fourth dimension (``SearchSpace.task_zone``)
 METRICS = ("success_rate", "overtime_rate", "collision_rate")
 
 
@@ -67,14 +68,19 @@ def _check_range(name: str, value: Any) -> tuple[float, float]:
 
 @dataclass(frozen=True)
 class SearchSpace:
-    """The box the tuner searches (the paper's §4.2.1 ranges). D_T, D_F in metres; D_S per step."""
+    """The box the tuner searches (the paper's §4.2.1 ranges). D_T, D_F in metres; D_S per step.
+
+    ``task_zone`` (metres; None: not tuned) adds the radius of ``planning.adaptive``'s task zone as a fourth
+    dimension: within it of the stage's manipulation point the switch distance is D_F rather than D_T, and 0
+    is the paper's switch."""
 
     D_T: tuple[float, float] = (0.1, 0.4)
     D_F: tuple[float, float] = (0.1, 0.4)
     D_S: tuple[float, float] = (0.02, 0.05)
+    task_zone: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
-        for name in PARAMS:
+        for name in self.names:
             object.__setattr__(self, name, _check_range(name, getattr(self, name)))
         if self.D_T[0] <= 0 or self.D_T[1] >= 2:
             raise ConfigError(f"D_T must lie in (0, 2) m, got range {self.D_T}")
@@ -82,15 +88,22 @@ class SearchSpace:
             raise ConfigError(f"D_F must be a positive distance, got range {self.D_F}")
         if self.D_S[0] <= 0 or self.D_S[1] > 0.1:
             raise ConfigError(f"D_S must lie in (0, 0.1], got range {self.D_S}")
+        if self.task_zone is not None and (self.task_zone[0] < 0 or self.task_zone[1] > 1):
+            raise ConfigError(f"task_zone (a radius) must lie in [0, 1] m, got range {self.task_zone}")
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The dimensions searched: ``PARAMS``, and ``task_zone`` where a range is given for it."""
+        return PARAMS + (ZONE,) if self.task_zone is not None else PARAMS
 
     @classmethod
     def parse(cls, overrides: Sequence[str]) -> "SearchSpace":
-        """``["D_T=0.2:0.35", ...]`` → a space with those ranges replaced."""
+        """``["D_T=0.2:0.35", "task_zone=0:0.3", ...]`` → a space with those ranges replaced (or added)."""
         ranges: dict[str, tuple[float, float]] = {}
         for item in overrides:
             name, _, text = item.partition("=")
-            if name not in PARAMS:
-                raise UnknownNameError("parameter", name, PARAMS)
+            if name not in PARAMS + (ZONE,):
+                raise UnknownNameError("parameter", name, PARAMS + (ZONE,))
             low, sep, high = text.partition(":")
             try:
                 ranges[name] = (float(low), float(high)) if sep else None  # type: ignore[assignment]
@@ -101,7 +114,11 @@ class SearchSpace:
         return cls(**ranges)
 
     def bounds(self) -> np.ndarray:
-        return np.array([getattr(self, n) for n in PARAMS])
+        return np.array([getattr(self, n) for n in self.names])
+
+    def to_dict(self) -> dict:
+        """The ranges (``task_zone`` only where searched, so a study from before it keeps its identity)."""
+        return {n: list(getattr(self, n)) for n in self.names}
 
 
 def _check_number(name: str, value: Any) -> float:
@@ -154,7 +171,8 @@ class TuneConfig:
     motion: str = "1d"
     n_envs: int = 64
     # The switch trials train and score on: the paper's (0), as the BO of §3.5 tuned it; a positive
-    # radius tunes D_T, D_F, D_S for the task zone of ``planning.adaptive`` instead.
+    # radius tunes D_T, D_F, D_S for the task zone of ``planning.adaptive`` instead (``space.task_zone``:
+    # the radius is tuned too).
     task_zone: float = 0.0
     # Tuning on recorded worlds (``learn.tune_worlds``): the LOG#EPISODE names every trial re-runs, with the
     # shipped policies (or ``policy``), instead of training; empty: the training study of §3.5.
@@ -190,11 +208,14 @@ class TuneConfig:
             raise ConfigError(f"n_initial must be ≥ 1 and window ≥ 2, got {self.n_initial}, {self.window}")
         if not 0 < self.tolerance < 1:
             raise ConfigError(f"tolerance must lie in (0, 1), got {self.tolerance}")
+        if self.space.task_zone is not None and self.task_zone:
+            raise ConfigError(f"--task-zone {self.task_zone} fixes the zone's radius and --range task_zone=... tunes it; "
+                              "give one of them")
 
     def to_dict(self) -> dict:
         out = asdict(self)
         out["tasks"] = list(self.tasks)
-        out["space"] = {n: list(getattr(self.space, n)) for n in PARAMS}
+        out["space"] = self.space.to_dict()
         out["worlds"] = list(self.worlds)
         return out
 
@@ -239,10 +260,10 @@ def initial_design(space: SearchSpace, n: int = 7, seed: int = 0) -> list[dict[s
     optimisation from a generator seeded by ``seed``."""
     from scipy.stats import qmc
 
-    unit = qmc.LatinHypercube(d=len(PARAMS), scramble=False, optimization="random-cd",
+    unit = qmc.LatinHypercube(d=len(space.names), scramble=False, optimization="random-cd",
                               rng=np.random.default_rng(seed)).random(n)
     points = qmc.scale(unit, *space.bounds().T)
-    return [{name: float(round(v, 6)) for name, v in zip(PARAMS, row)} for row in points]
+    return [{name: float(round(v, 6)) for name, v in zip(space.names, row)} for row in points]
 
 
 def converged(values: Sequence[float], n_initial: int = 7, window: int = 3, tolerance: float = 0.05) -> bool:
@@ -285,7 +306,7 @@ def DeterministicGPSampler(seed: int, n_startup_trials: int = 7):
 def distributions(space: SearchSpace) -> dict:
     from optuna.distributions import FloatDistribution
 
-    return {n: FloatDistribution(*getattr(space, n)) for n in PARAMS}
+    return {n: FloatDistribution(*getattr(space, n)) for n in space.names}
 
 
 # -- one trial ----------------------------------------------------------------------------------
@@ -316,6 +337,11 @@ class TrialSpec:
 TrialFn = Callable[[TrialSpec], dict]
 
 
+def zone_of(spec: TrialSpec) -> float:
+    """The task zone's radius a trial runs: its tuned one where the study searches it, else the study's own."""
+    return float(spec.params.get(ZONE, spec.task_zone))
+
+
 def train_and_evaluate(spec: TrialSpec) -> dict:
     """Train adaptive PPO in the kinematic cell for each task, evaluate it in the kinematic cell.
 
@@ -332,7 +358,7 @@ def train_and_evaluate(spec: TrialSpec) -> dict:
     for task in spec.tasks:
         env = EnvConfig(spec=CellSpec(task=task, obstacle=spec.obstacle, motion=spec.motion),
                         planner=PlannerParams(d_t=spec.params["D_T"], d_f=spec.params["D_F"], d_s=spec.params["D_S"],
-                                              task_zone=spec.task_zone))
+                                              task_zone=zone_of(spec)))
         config = TrainConfig(env=env, steps=spec.steps, seed=spec.seed, n_envs=spec.n_envs,
                              checkpoint_every=spec.steps + 1, init=spec.init.get(task))
         summary = train(config, Path(spec.out_dir) / task, progress=spec.progress, command="twincell tune")
@@ -553,7 +579,7 @@ def _trial_row(t) -> dict:
     from optuna.trial import TrialState
 
     row = {"number": t.user_attrs.get("iteration", t.number), "optuna_number": t.number,
-           "params": {n: t.params[n] for n in PARAMS if n in t.params}, "state": t.state.name,
+           "params": {n: t.params[n] for n in PARAMS + (ZONE,) if n in t.params}, "state": t.state.name,
            "value": t.value if t.state == TrialState.COMPLETE else None}
     for key in ("fidelity", "metrics", "short_value", "short_metrics", "seed", "full_seed", "train_steps",
                 "eval_steps", "wall_s", "error", "design"):
@@ -606,7 +632,7 @@ def replay_trial(storage: str | Path, iteration: int, trial_fn: TrialFn = train_
     if logged.state.name != "COMPLETE":
         raise ConfigError(f"iteration {iteration} of {storage} failed ({logged.user_attrs.get('error')}); "
                           "nothing to compare")
-    params = {n: logged.params[n] for n in PARAMS}
+    params = {n: logged.params[n] for n in config.space.names}
     root = Path(out_dir) if out_dir else Path(str(storage) + ".replay")
     record = run_trial(config, params, iteration, root, trial_fn, [], fidelity=logged.user_attrs.get("fidelity"))
     logged_metrics = logged.user_attrs["metrics"]

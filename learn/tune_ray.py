@@ -21,7 +21,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from learn.tune import (PARAMS, STUDY_NAME, DeterministicGPSampler, TrialFn, TuneConfig, _check_result, _specs,
+from learn.tune import (STUDY_NAME, DeterministicGPSampler, TrialFn, TuneConfig, _check_result, _specs,
                         converged, distributions, initial_design, mean_metrics, open_study, study_summary,
                         train_and_evaluate, y_bo)
 from twincell.errors import DependencyNotInstalled, TwincellError
@@ -48,7 +48,7 @@ def _trainable(params: dict, *, config_dict: dict, root: str, trial_fn: TrialFn)
 
     config = TuneConfig.from_dict(config_dict)
     k = int(params[ITERATION_KEY])
-    values = {n: float(params[n]) for n in PARAMS}
+    values = {n: float(params[n]) for n in config.space.names}
     first_spec, full_spec = _specs(config, values, k, Path(root))
     first = _check_result(trial_fn(first_spec), first_spec)
     metrics = {"tasks": first["tasks"], **mean_metrics(first["tasks"])}
@@ -138,7 +138,7 @@ def tune_ray(config: TuneConfig, address: str, storage: str | Path, trial_fn: Tr
     dists = distributions(config.space)
     rows = []
     for result in results:
-        params = {n: float(result.config[n]) for n in PARAMS}
+        params = {n: float(result.config[n]) for n in config.space.names}
         rows.append((int(result.config[ITERATION_KEY]), params, result))
     for k, params, result in sorted(rows, key=lambda r: r[0]):
         metrics = result.metrics or {}

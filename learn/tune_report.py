@@ -7,7 +7,7 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
-from learn.tune import PARAMS
+from learn.tune import PARAMS, ZONE
 
 __all__ = ["plot_study", "markdown_summary", "write_report"]
 
@@ -35,7 +35,8 @@ def plot_study(summary: dict, out_dir: str | Path) -> list[Path]:
         ax.grid(alpha=0.3)
 
     fig, ax = plt.subplots(figsize=(6, 3.6))
-    for name, colour in zip(PARAMS, ("tab:blue", "tab:orange", "tab:green")):
+    names = PARAMS + ((ZONE,) if rows and ZONE in rows[0]["params"] else ())
+    for name, colour in zip(names, ("tab:blue", "tab:orange", "tab:green", "tab:purple")):
         values = [r["params"][name] for r in rows]
         if name == "D_S":
             values = [v * 10 for v in values]
@@ -85,30 +86,46 @@ def _pct(v: float | None) -> str:
     return "-" if v is None else f"{v:.1%}"
 
 
+def _zoned(summary: dict) -> bool:
+    return ZONE in summary["config"].get("space", {})
+
+
+def _cells(p: dict, zoned: bool) -> str:
+    """A parameter set's table cells: D_T, D_F, D_S, and the task zone's radius where the study tunes it ("logs'"
+    where a held-out row runs each log's own)."""
+    cells = f"{p.get('D_T', 0):.3f} | {p.get('D_F', 0):.3f} | {p.get('D_S', 0):.4f}"
+    if zoned:
+        cells += f" | {p[ZONE]:.3f}" if ZONE in p else " | logs'"
+    return cells
+
+
 def markdown_summary(summary: dict, final: dict | None = None) -> str:
     c = summary["config"]
+    zoned = _zoned(summary)
+    head, rule = ("| D_T | D_F | D_S | task zone |", "|---|---|---|---|") if zoned else ("| D_T | D_F | D_S |", "|---|---|---|")
     where = (f" on {len(c['worlds'])} recorded worlds (each trial re-runs them with the "
              f"{'given' if c.get('policy') else 'shipped'} policies: no training)" if c.get("worlds") else "")
     lines = [f"# Tuning study: tasks {', '.join(c['tasks'])}{where}", "",
              f"{summary['evaluations']} evaluations, converged: {summary['converged']}, best-so-far within 5% of the "
              f"final best after {summary['evaluations_to_within_5pct']} evaluations; {summary['train_steps']:,} "
              f"training cell steps, {summary['eval_steps']:,} evaluation cell steps.", "",
-             "| iteration | D_T | D_F | D_S | fidelity | success | overtime | collision | Y_BO |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             f"| iteration {head} fidelity | success | overtime | collision | Y_BO |",
+             f"|---{rule}---|---|---|---|---|"]
     for r in summary["trials"]:
         p = r["params"]
         if r["value"] is None:
-            lines.append(f"| {r['number']} | {p.get('D_T', 0):.3f} | {p.get('D_F', 0):.3f} | {p.get('D_S', 0):.4f} | failed: "
-                         f"{r.get('error', '')} | | | | |")
+            lines.append(f"| {r['number']} | {_cells(p, zoned)} | failed: {r.get('error', '')} | | | | |")
             continue
         m = r["metrics"]
-        lines.append(f"| {r['number']} | {p['D_T']:.3f} | {p['D_F']:.3f} | {p['D_S']:.4f} | {r.get('fidelity', 'full')} | "
+        lines.append(f"| {r['number']} | {_cells(p, zoned)} | {r.get('fidelity', 'full')} | "
                      f"{_pct(m['success_rate'])} | {_pct(m['overtime_rate'])} | {_pct(m['collision_rate'])} | "
                      f"{r['value']:.4f} |")
     best = summary.get("best")
     if best:
-        lines += ["", f"Best: iteration {best['number']}, D_T = {best['params']['D_T']:.3f} m, D_F = "
-                  f"{best['params']['D_F']:.3f} m, D_S = {best['params']['D_S']:.4f}, Y_BO = {best['value']:.4f}."]
+        b = best["params"]
+        zone = f", task zone {b[ZONE]:.3f} m" if ZONE in b else ""
+        lines += ["", f"Best: iteration {best['number']}, D_T = {b['D_T']:.3f} m, D_F = {b['D_F']:.3f} m, D_S = "
+                  f"{b['D_S']:.4f}{zone}, Y_BO = {best['value']:.4f}."]
     if final:
         lines += ["", "| final policies, fresh episodes | success | overtime | collision |", "|---|---|---|---|"]
         for where in ("kinematic", "twin"):
@@ -124,10 +141,9 @@ def markdown_summary(summary: dict, final: dict | None = None) -> str:
     if held:
         n = max(c["episodes"] for c in held.values())
         lines += ["", f"Held out: {n} recorded episodes the study never saw, re-run in their logged worlds.", "",
-                  "| parameters | D_T | D_F | D_S | success | overtime | collision | Y_BO |", "|---|---|---|---|---|---|---|---|"]
+                  f"| parameters {head} success | overtime | collision | Y_BO |", f"|---{rule}---|---|---|---|"]
         for name, c in held.items():
-            p = c["params"]
-            lines.append(f"| {name} | {p['D_T']:.3f} | {p['D_F']:.3f} | {p['D_S']:.4f} | {_pct(c['success_rate'])} | "
+            lines.append(f"| {name} | {_cells(c['params'], zoned)} | {_pct(c['success_rate'])} | "
                          f"{_pct(c['overtime_rate'])} | {_pct(c['collision_rate'])} | {c['value']:.4f} |")
     return "\n".join(lines) + "\n"
 

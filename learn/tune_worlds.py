@@ -133,7 +133,8 @@ def prepare(refs: Sequence[str], policy: str | None = None) -> tuple[list[str], 
 
 def evaluate_world(ref: str, params: dict[str, float], task_zone: float | None = None,
                    policy: str | None = None) -> dict:
-    """One recorded episode re-run in its logged world under ``params`` (D_T, D_F, D_S): its outcome."""
+    """One recorded episode re-run in its logged world under ``params`` (D_T, D_F, D_S, and ``task_zone`` where the
+    study tunes it; else ``task_zone``, and None: the log's own switch): its outcome."""
     from capture.cores.planner import PlannerCore
     from capture.messages import OUTCOME_NAMES
     from capture.nodes.configs import planner_config
@@ -141,6 +142,7 @@ def evaluate_world(ref: str, params: dict[str, float], task_zone: float | None =
     world, settings = _world(ref)
     loop, loaded = _loop(settings, policy)
     changes = {"d_t": params["D_T"], "d_f": params["D_F"], "d_s": params["D_S"]}
+    task_zone = params.get("task_zone", task_zone)  # a study that tunes the zone's radius names it per trial
     if task_zone is not None:
         changes["task_zone"] = task_zone
     if policy is not None:

@@ -18,7 +18,7 @@ from planning import zu3
 from planning.kinematics import ik_tcp_nearest
 from planning.scripted import PlannerObservation, ScriptState, resync, scripted_step
 from planning.stages import Stage
-from planning.transforms import apply_delta, down_pose, matrix_to_rotvec
+from planning.transforms import apply_delta, down_pose, matrix_to_rotvec, with_proper_rotation
 
 __all__ = ["CellView", "View", "OBS_DIM", "ACT_DIM", "WORKSPACE_LOW", "WORKSPACE_HIGH", "observation", "observation_batch", "rl_goal",
            "rl_goal_batch", "GeometryController", "JointMotion", "limit_joint_step", "scale_joint_step", "max_joint_step",
@@ -215,7 +215,7 @@ class JointMotion:
                 self.pending = None
             self.last = q
             return q
-        result = ik_tcp_nearest(tcp_goal, q_current)
+        result = ik_tcp_nearest(with_proper_rotation(tcp_goal), q_current)  # float32 poses drift ~1e-6
         if not result.reachable:
             return None
         if np.any(np.abs(result.q - q_current) > self.max_step) and tcp_z >= RL_FLOOR:

@@ -33,6 +33,7 @@ __all__ = [
     "apply_delta",
     "rotation_angle",
     "down_pose",
+    "with_proper_rotation",
 ]
 
 # Below this angle the Rodrigues coefficients switch to their Taylor series, where the closed forms
@@ -272,3 +273,21 @@ def down_pose(position, yaw: float = 0.0) -> np.ndarray:
     m[:3, :3] = np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
     m[:3, 3] = position
     return m
+
+
+def with_proper_rotation(T: np.ndarray | list | tuple, tol: float = 1e-6) -> np.ndarray:
+    """Pose(s) whose rotation block drifted from a rotation by more than ``tol`` (|R^T R - I|), projected
+    onto the nearest rotation (SVD); poses within ``tol`` come back unchanged, bit for bit. A pose that
+    went through a float32 quaternion (SAPIEN's) and a few products drifts by ~1e-6, which the IK's
+    check (the same ``tol``) refuses; leaving the others alone keeps every re-run that passed it identical."""
+    T = _as_mat(T, 4, "T")
+    R = T[..., :3, :3]
+    err = np.abs(np.einsum("...ki,...kj->...ij", R, R) - np.eye(3)).max(axis=(-1, -2), initial=0.0)
+    if not np.any(err > tol):
+        return T
+    U, _, Vt = np.linalg.svd(R)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[..., :, 2] *= d[..., None]
+    out = T.copy()
+    out[..., :3, :3] = np.where((err > tol)[..., None, None], U @ Vt, R)
+    return out

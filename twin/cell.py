@@ -8,6 +8,7 @@ Vulkan device; rendering ones go through lavapipe on the CPU when there is no GP
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import tempfile
@@ -139,6 +140,11 @@ _CV_FROM_SAPIEN = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0
 def camera_pose() -> np.ndarray:
     """World-from-camera (OpenCV axes) of the cell's fixed camera mount: what ``render`` reports, bit for
     bit, without a renderer (replay re-simulates the plant physics-only)."""
+    return _camera_pose().copy()
+
+
+@functools.cache
+def _camera_pose() -> np.ndarray:  # the mount is fixed: computed once (a plant re-run asks each camera tick)
     return pose_matrix(_look_at(CAMERA_EYE, CAMERA_TARGET)) @ np.linalg.inv(_CV_FROM_SAPIEN)
 
 
@@ -329,13 +335,20 @@ class Cell:
         v_end = (q_target - self._q_target) / dt
         path = interpolate_step(self._q_target, self._v_target, q_target, n, dt, v_end=v_end).q
         finger = zu3.FINGER_TRAVEL if gripper_open else 0.0
+        # The substeps' targets and obstacle positions in one call each (the values n calls would give, element
+        # for element): per substep only what must happen between physics steps is left in Python.
+        targets = np.concatenate([path, np.full((n, 2), finger)], axis=1).tolist()
+        joints, physx = self.robot.active_joints, self.scene.physx_system
+        if self.obstacle is not None:
+            positions = self.motion.position((self._substep + 1 + np.arange(n)) / self.config.physics_hz)
         for k in range(n):
-            self._set_targets(np.concatenate([path[k], [finger, finger]]))
+            for joint, target in zip(joints, targets[k]):
+                joint.set_drive_target(target)
             self._substep += 1
             if self.obstacle is not None:
-                self._obstacle_body.set_kinematic_target(sapien.Pose(self.motion.position(self.time)))
+                self._obstacle_body.set_kinematic_target(sapien.Pose(positions[k]))
             self.task.pre_step()
-            self.scene.step()
+            physx.step()
             if self.obstacle is not None and not self._collided:
                 self._collided = self._robot_touches_obstacle()
         self._q_target, self._v_target, self._gripper_open = q_target, v_end, bool(gripper_open)
@@ -396,12 +409,13 @@ class Cell:
 
     # -- contacts and distances ----------------------------------------------------------------
     def _robot_touches_obstacle(self) -> bool:
-        oid = self.obstacle.per_scene_id
-        for contact in self.scene.get_contacts():
-            a, b = contact.bodies[0].entity.per_scene_id, contact.bodies[1].entity.per_scene_id
-            if (a == oid and b in self._robot_ids) or (b == oid and a in self._robot_ids):
-                if any(p.separation <= 0.0 for p in contact.points):
-                    return True
+        oid, robot = self.obstacle.per_scene_id, self._robot_ids
+        for contact in self.scene.physx_system.get_contacts():
+            first, second = contact.bodies
+            a, b = first.entity.per_scene_id, second.entity.per_scene_id
+            other = b if a == oid else a if b == oid else None
+            if other in robot and any(p.separation <= 0.0 for p in contact.points):
+                return True
         return False
 
     def _fingers_touching(self, entity: sapien.Entity) -> set[str]:

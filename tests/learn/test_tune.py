@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from learn.tune import (SearchSpace, StudyMismatch, TuneConfig, Weights, converged, derived_seed, initial_design,
-                        mean_metrics, open_study, promote, replay_trial, tune, within_of_best, y_bo)
+from learn.tune import (SearchSpace, StudyMismatch, TrialSpec, TuneConfig, Weights, converged, derived_seed,
+                        initial_design, mean_metrics, open_study, promote, replay_trial, tune, within_of_best, y_bo,
+                        zone_of)
 from learn.tune_testing import synthetic_trial
 from twincell.errors import ConfigError, UnknownNameError
 
@@ -153,6 +154,32 @@ def test_serial_study_is_deterministic_and_finds_the_optimum(tmp_path):
     # a different seed gives a different study
     c = tune(TuneConfig(**SYNTH, trials=9, seed=1), tmp_path / "c.journal", trial_fn=synthetic_trial)
     assert [r["params"] for r in c["trials"]] != [r["params"] for r in a["trials"][:9]]
+
+
+def test_the_task_zone_is_a_fourth_dimension_only_when_asked(tmp_path):
+    plain = SearchSpace()
+    assert plain.names == ("D_T", "D_F", "D_S") and "task_zone" not in TuneConfig().identity()["space"]
+    zoned = SearchSpace.parse(["task_zone=0:0.3"])
+    assert zoned.names == ("D_T", "D_F", "D_S", "task_zone") and zoned.task_zone == (0.0, 0.3)
+    design = initial_design(zoned, 7, 0)
+    levels = sorted(p["task_zone"] for p in design)
+    np.testing.assert_allclose(levels, [0.3 * (k + 0.5) / 7 for k in range(7)], atol=1e-6)  # one per stratum
+    config = TuneConfig(**SYNTH, trials=9, space=zoned)
+    summary = tune(config, tmp_path / "zone.journal", trial_fn=synthetic_trial)
+    assert all(0.0 <= r["params"]["task_zone"] <= 0.3 for r in summary["trials"]) and len(summary["trials"]) == 9
+    assert summary["config"]["space"]["task_zone"] == [0.0, 0.3]
+    assert TuneConfig.from_dict(summary["config"]).space == zoned
+    with pytest.raises(StudyMismatch, match="space"):  # a zoned study is another study than a plain one
+        open_study(TuneConfig(**SYNTH, trials=9), tmp_path / "zone.journal")
+    spec = TrialSpec(params={"D_T": 0.3, "D_F": 0.2, "D_S": 0.03, "task_zone": 0.12}, iteration=0, stage="full", seed=0,
+                     steps=1000, tasks=("pick_place",), episodes=1, eval_seed=0, out_dir="", task_zone=0.15)
+    assert zone_of(spec) == 0.12 and zone_of(TrialSpec(**{**spec.__dict__, "params": {"D_T": 0.3}})) == 0.15
+    with pytest.raises(ConfigError, match="give one of them"):
+        TuneConfig(space=zoned, task_zone=0.15)
+    with pytest.raises(ConfigError, match=r"task_zone.*\[0, 1\]"):
+        SearchSpace.parse(["task_zone=-0.1:0.3"])
+    with pytest.raises(UnknownNameError):
+        SearchSpace.parse(["zone=0:0.3"])
 
 
 def _run_killed(storage: Path, kill_at: int, trials: int) -> subprocess.CompletedProcess:

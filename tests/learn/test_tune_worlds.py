@@ -75,3 +75,25 @@ def test_tune_on_recorded_worlds_writes_its_study_and_compares_on_held_out_episo
     assert "recorded worlds" in text and "Held out: 1 recorded episodes" in text
     assert main(["tune", "--replay", str(storage), "--trial", "1", "--json"]) == 0  # nothing trained: the same
     assert json.loads(capsys.readouterr().out)["match"]
+
+
+def test_a_study_may_tune_the_task_zone_too_and_the_paper_runs_its_own_switch(recorded, tmp_path, capsys, monkeypatch):
+    import learn.tune_worlds as tw
+
+    zones = []
+    real = tw.evaluate_world
+    monkeypatch.setattr(tw, "evaluate_world", lambda ref, params, task_zone=None, policy=None: (
+        zones.append(params.get("task_zone", task_zone)), real(ref, params, task_zone, policy))[1])
+    args = ["tune", "--worlds", str(recorded), "--where", "outcome=success", "--trials", "2", "--jobs", "1",
+            "--range", "task_zone=0.05:0.3", "--held-out", "0.5", "--storage", str(tmp_path / "zone.journal"),
+            "--report", str(tmp_path / "report"), "--json"]
+    assert main(args) == 0
+    summary = json.loads(capsys.readouterr().out)
+    tuned = [r["params"]["task_zone"] for r in summary["trials"]]
+    assert len(tuned) == 2 and all(0.05 <= z <= 0.3 for z in tuned)
+    held = summary["held_out"]
+    assert held["paper (§4.2.1)"]["params"]["task_zone"] == 0.0
+    assert held["recorded worlds (this study's best)"]["params"]["task_zone"] == summary["best"]["params"]["task_zone"]
+    assert zones[:2] == tuned and zones[-1] == 0.0  # each trial's own radius reached the re-run, the paper's last
+    text = (tmp_path / "report" / "summary.md").read_text()
+    assert "| task zone |" in text and f"{tuned[0]:.3f}" in text

@@ -329,3 +329,24 @@ def test_apply_delta_translates_in_world_and_rotates_about_tcp() -> None:
     np.testing.assert_allclose(T2[:3, :3], T[:3, :3] @ tf.rot_z(-0.5), atol=1e-15)
     batch = tf.apply_delta(np.broadcast_to(T, (4, 4, 4)), np.zeros((4, 3)), np.zeros(3))
     np.testing.assert_allclose(batch, np.broadcast_to(T, (4, 4, 4)))
+
+
+def test_a_float32_drifted_goal_is_re_orthonormalised_and_a_proper_one_kept_bit_for_bit() -> None:
+    """A TCP goal that went through float32 poses drifts past the IK's 1e-6 check (a light_switch 2D
+    episode re-run on its plant truth did: 1.03e-6); ``JointMotion`` projects only such goals."""
+    from planning.control import JointMotion
+
+    q = np.array([0.3, 1.2, -1.4, 1.6, -1.57, 0.2])
+    T = K.tcp_pose(q)
+    assert np.array_equal(tf.with_proper_rotation(T), T)
+    drifted = T.copy()
+    drifted[:3, :3] *= 1.0 + 2e-6  # |R^T R - I| = 4e-6
+    with pytest.raises(ValueError, match="re-orthonormalise"):
+        K.ik_tcp_nearest(drifted, q)
+    fixed = tf.with_proper_rotation(drifted)
+    R = fixed[:3, :3]
+    assert np.abs(R.T @ R - np.eye(3)).max() < 1e-12 and np.linalg.det(R) > 0
+    np.testing.assert_allclose(fixed, T, atol=1e-5)
+    assert JointMotion().command(drifted, q) is not None
+    batch = tf.with_proper_rotation(np.stack([T, drifted]))
+    assert np.array_equal(batch[0], T)  # a proper pose in a batch is kept as it is

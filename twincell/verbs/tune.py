@@ -11,6 +11,7 @@ Examples::
     twincell tune --ray 127.0.0.1:6379 --cpus-per-trial 1 --storage runs/tune_ray.journal
     twincell tune --worlds runs/recorded/ --held-out 0.25 --storage runs/worlds.journal --report runs/worlds
     twincell tune --worlds runs/recorded/ --where task=pick_place --ray 127.0.0.1:6379   # episodes on Ray
+    twincell tune --worlds runs/recorded/ --range task_zone=0:0.3 --held-out 0.2   # the zone's radius as well
 
 The study lives in an append-only Optuna journal file (``--storage``); running the same command again
 resumes it, and a file that holds a study with other options is refused. ``--json`` prints
@@ -25,7 +26,7 @@ import json
 from twincell.spec import TASK_NAMES
 from twincell.verbs.options import add_cell_options, positive
 
-HELP = "tune D_T, D_F, D_S by Bayesian optimisation (GP + log-EI)"
+HELP = "tune D_T, D_F, D_S (and the task zone) by Bayesian optimisation (GP + log-EI)"
 
 
 def _config(args: argparse.Namespace):
@@ -69,7 +70,7 @@ def _recorded_worlds(args: argparse.Namespace):
     return kept, tasks, {"policy": args.policy}
 
 
-def _compare_candidates(args: argparse.Namespace, best: dict | None) -> dict[str, dict]:
+def _compare_candidates(args: argparse.Namespace, best: dict | None, zoned: bool = False) -> dict[str, dict]:
     from learn.tune_worlds import PAPER_PARAMS
     from twincell.errors import ConfigError
 
@@ -79,12 +80,21 @@ def _compare_candidates(args: argparse.Namespace, best: dict | None) -> dict[str
     for text in args.compare or []:
         name, _, values = text.partition("=")
         try:
-            d_t, d_f, d_s = (float(v) for v in values.split(","))
+            numbers = [float(v) for v in values.split(",")]
         except ValueError:
-            raise ConfigError(f"--compare takes NAME=D_T,D_F,D_S (three numbers), got {text!r}") from None
-        out[name] = {"D_T": d_t, "D_F": d_f, "D_S": d_s}
-    out["paper (§4.2.1)"] = dict(PAPER_PARAMS)
+            numbers = []
+        if len(numbers) not in (3, 4):
+            raise ConfigError(f"--compare takes NAME=D_T,D_F,D_S[,TASK_ZONE] (three numbers, and the zone's radius "
+                              f"where it is not the logs' own), got {text!r}")
+        out[name] = dict(zip(("D_T", "D_F", "D_S", "task_zone"), numbers))
+    # The paper has no task zone: in a study that tunes the zone, its row runs the paper's switch (radius 0).
+    out["paper (§4.2.1)"] = {**PAPER_PARAMS, **({"task_zone": 0.0} if zoned else {})}
     return out
+
+
+def _params_text(p: dict) -> str:
+    zone = f"  zone {p['task_zone']:.3f}" if "task_zone" in p else ""
+    return f"D_T {p['D_T']:.3f}  D_F {p['D_F']:.3f}  D_S {p['D_S']:.4f}{zone}"
 
 
 def _print_record(record: dict) -> None:
@@ -94,7 +104,7 @@ def _print_record(record: dict) -> None:
         tqdm.write(f"iteration {record['iteration']:>3}  failed: {record['error']}")
         return
     p, m = record["params"], record["metrics"]
-    tqdm.write(f"iteration {record['iteration']:>3}  D_T {p['D_T']:.3f}  D_F {p['D_F']:.3f}  D_S {p['D_S']:.4f}  "
+    tqdm.write(f"iteration {record['iteration']:>3}  {_params_text(p)}  "
           f"{record['fidelity']:<5}  success {m['success_rate']:6.1%}  overtime {m['overtime_rate']:5.1%}  "
           f"collision {m['collision_rate']:5.1%}  Y_BO {record['value']:+.4f}")
 
@@ -102,15 +112,14 @@ def _print_record(record: dict) -> None:
 def _print_summary(summary: dict) -> None:
     for name, row in (summary.get("held_out") or {}).items():
         p = row["params"]
-        print(f"held out ({row['episodes']} episodes), {name}: D_T {p['D_T']:.3f}  D_F {p['D_F']:.3f}  D_S "
-              f"{p['D_S']:.4f}  success {row['success_rate']:.1%}  overtime {row['overtime_rate']:.1%}  collision "
+        print(f"held out ({row['episodes']} episodes), {name}: {_params_text(p)}  success {row['success_rate']:.1%}  overtime {row['overtime_rate']:.1%}  collision "
               f"{row['collision_rate']:.1%}  Y_BO {row['value']:+.4f}")
     best = summary["best"]
     print(f"{summary['evaluations']} evaluations, converged: {summary['converged']}, "
           f"{summary['train_steps']:,} training cell steps")
     if best:
         p, m = best["params"], best["metrics"]
-        print(f"best: iteration {best['number']}  D_T {p['D_T']:.3f} m  D_F {p['D_F']:.3f} m  D_S {p['D_S']:.4f}  "
+        print(f"best: iteration {best['number']}  {_params_text(p)}  "
               f"success {m['success_rate']:.1%}  overtime {m['overtime_rate']:.1%}  collision "
               f"{m['collision_rate']:.1%}  Y_BO {best['value']:+.4f}")
 
@@ -164,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
         summary = tune(config, args.storage, trial_fn=trial_fn, progress=progress, bars=not args.json)
         if args.held_out_worlds:
             held, problems = prepare(args.held_out_worlds, config.policy)
-            summary["held_out"] = compare_on_worlds(held, _compare_candidates(args, summary["best"]),
+            summary["held_out"] = compare_on_worlds(held, _compare_candidates(args, summary["best"], config.space.task_zone is not None),
                                                     config.task_zone or None, config.policy, args.jobs, args.ray,
                                                     progress=not args.json)
             from learn.tune import y_bo
@@ -209,7 +218,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="study seed: initial design, proposals, training seeds")
     p.add_argument("--storage", default="runs/tune.journal", help="the study's journal file (resumed if it exists)")
     p.add_argument("--range", action="append", metavar="NAME=LOW:HIGH",
-                   help="override a search range, e.g. D_T=0.1:0.4 (repeatable)")
+                   help="override a search range, e.g. D_T=0.1:0.4 (repeatable); task_zone=0:0.3 tunes the task "
+                        "zone's radius too (planning.adaptive; 0 is the paper's switch)")
     p.add_argument("--weights", nargs=3, metavar=("W_SUCCESS", "W_OVERTIME", "W_COLLIDE"),
                    help="ω of Y_BO (default -1 0.5 5)")
     add_cell_options(p, seed=False)
@@ -221,7 +231,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--held-out", type=float, default=0.0, metavar="FRACTION",
                    help="with --worlds: keep this share of the episodes out of the study, then compare the best, the "
                         "paper's and --compare's parameters on them")
-    p.add_argument("--compare", action="append", default=[], metavar="NAME=D_T,D_F,D_S",
+    p.add_argument("--compare", action="append", default=[], metavar="NAME=D_T,D_F,D_S[,ZONE]",
                    help="with --held-out: another parameter set to compare (e.g. a training study's best)")
     p.add_argument("--policy", metavar="FILE", help="with --worlds and one task: this policy instead of the shipped one")
     p.add_argument("--jobs", type=int, default=None,
