@@ -1,6 +1,6 @@
 """Benchmark a fleet of logs: the catalog from summaries, ``verify DIR`` locally and on Ray, one log split by episode.
 
-Usage: ``python bench/bench_fleet.py [--log LOG] [--logs N] [--jobs J] [--skip-ray] [--json]`` with the
+Usage: ``python bench/bench_fleet.py [--log LOG] [--logs N] [--jobs J] [--skip-ray] [--only PART] [--json]`` with the
 project root importable (run it under the numerics profile, as ``twincell`` runs: ``python -m twincell.numerics
 exec -- python bench/bench_fleet.py``). Three figures (issue 19):
 
@@ -185,6 +185,8 @@ def main() -> int:
     p.add_argument("--jobs", type=int, default=2, help="local processes and Ray CPUs (default 2)")
     p.add_argument("--repeat", type=int, default=2, help="runs of the catalog and the one-log figures; the best counts")
     p.add_argument("--skip-ray", action="store_true")
+    p.add_argument("--only", choices=("catalog", "verify-dir", "one-log"), action="append",
+                   help="measure only this part (repeatable; default: all three)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -197,16 +199,21 @@ def main() -> int:
             print(f"recording {path} (five ground-truth pick_place episodes)...", file=sys.stderr)
             run_session(SessionConfig(spec=CellSpec(task="pick_place"), episodes=5, record=path, ground_truth=True),
                         progress=lambda _: None)
+        parts = set(args.only or ("catalog", "verify-dir", "one-log"))
         goldens = _copies(sorted(DATASETS.glob("*.mcap")), args.logs, temp / "goldens")
-        report = {"cpus": os.cpu_count(), "load_average": [round(x, 2) for x in os.getloadavg()]}
-        report["catalog"] = {"goldens": bench_catalog(temp / "goldens", args.repeat)}
-        _copies([Path(path)], args.logs, temp / "sessions")
-        report["catalog"]["five_episode_logs"] = bench_catalog(temp / "sessions", args.repeat)
-        shutil.rmtree(temp / "sessions")
-        print("verifying the golden copies...", file=sys.stderr)
-        report["verify_dir"] = bench_verify_dir(goldens, args.jobs, not args.skip_ray)
-        print("verifying the 5-episode log...", file=sys.stderr)
-        report["one_log"] = bench_one_log(path, args.jobs, args.repeat, temp)
+        report = {"cpus": os.cpu_count(), "load_average": [round(x, 2) for x in os.getloadavg()],
+                  "catalog": {}, "verify_dir": {}, "one_log": None}
+        if "catalog" in parts:
+            report["catalog"]["goldens"] = bench_catalog(temp / "goldens", args.repeat)
+            _copies([Path(path)], args.logs, temp / "sessions")
+            report["catalog"]["five_episode_logs"] = bench_catalog(temp / "sessions", args.repeat)
+            shutil.rmtree(temp / "sessions")
+        if "verify-dir" in parts:
+            print("verifying the golden copies...", file=sys.stderr)
+            report["verify_dir"] = bench_verify_dir(goldens, args.jobs, not args.skip_ray)
+        if "one-log" in parts:
+            print("verifying the 5-episode log...", file=sys.stderr)
+            report["one_log"] = bench_one_log(path, args.jobs, args.repeat, temp)
         report["load_average_after"] = [round(x, 2) for x in os.getloadavg()]
     finally:
         shutil.rmtree(temp, ignore_errors=True)
@@ -214,17 +221,21 @@ def main() -> int:
         print(json.dumps(report))
         return 0
     print(f"{report['cpus']} CPUs, load average {report['load_average']} before, {report['load_average_after']} after")
-    print(f"\n{'datasets list':<34}{'logs':>5}{'MB':>8}{'scanner s':>11}{'summary s':>11}{'faster':>8}  same rows")
+    if report["catalog"]:
+        print(f"\n{'datasets list':<34}{'logs':>5}{'MB':>8}{'scanner s':>11}{'summary s':>11}{'faster':>8}  same rows")
     for name, c in report["catalog"].items():
         print(f"  {name:<32}{c['logs']:>5}{c['mb']:>8.1f}{c['scan_s']:>11.3f}{c['summary_s']:>11.3f}"
               f"{c['faster']:>7.1f}×  {c['same_rows']}")
-    print(f"\n{'verify DIR (' + str(args.logs) + ' golden copies)':<34}{'s':>8}{'logs/s':>9}  identical")
+    if report["verify_dir"]:
+        print(f"\n{'verify DIR (' + str(args.logs) + ' golden copies)':<34}{'s':>8}{'logs/s':>9}  identical")
     for name, v in report["verify_dir"].items():
         label = f"{v['processes']} local processes" if name == "local" else f"Ray head, {v['cpus']} CPUs"
         extra = (f"  (head started in {v['head_start_s']} s)" if name == "ray" else
                  f"  ({v['cpu_s_per_log']:.2f} CPU s a log: {v['logs_per_s_free_cores']} logs/s on free cores)")
         print(f"  {label:<32}{v['seconds']:>8.1f}{v['logs_per_s']:>9.2f}  {v['identical']}/{args.logs}{extra}")
     one = report["one_log"]
+    if one is None:
+        return 0
     print(f"\nverify one log: {one['episodes']} episodes, {one['cell_seconds']} s of cell time ({one['log']})")
     print(f"  {'cores':<22}{'processes':>10}{'plant split':>13}{'s':>8}{'× real time':>13}{'busiest CPU s':>15}"
           f"{'× on free cores':>17}  verdict, same as serial")
