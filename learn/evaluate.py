@@ -103,7 +103,8 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
         obs = observation_batch(s.tcp_pose, s.grasp_pose, s.obstacle_pose, s.goal_position, s.d_ro, s.d_gt, s.d_gp)
         action = policy.means(obs) + std * rng.normal(size=(len(obs), 7))
         action = np.clip(action, -1, 1)
-        goal, grip = rl_goal_batch(s.tcp_pose, action, p.d_s, cell.grasp_task & (s.stage == Stage.EXECUTING), s.d_gt)
+        goal, grip = rl_goal_batch(s.tcp_pose, action, p.d_s, cell.grasp_task & (s.stage == Stage.EXECUTING), s.d_gt,
+                                   floor=p.mode != "pure")
         d_switch = switch_distance(p.d_t, s.stage, s.d_gt, s.d_gp, p.d_f, p.task_zone, d_ro.closing())
         geometry = drives_geometry(p.mode, s.d_ro, d_switch)
         for i in np.flatnonzero(geometry & ~done):

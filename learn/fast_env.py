@@ -136,7 +136,8 @@ class FastVecEnv(_WholeVecEnv):
         steps_before = self.cell_steps.copy()
         everyone = np.ones(self.num_envs, bool)
         goal, grip = rl_goal_batch(before.tcp_pose, self._actions, self.config.planner.d_s,
-                                   self.cell.grasp_task & (before.stage == Stage.EXECUTING), before.d_gt)
+                                   self.cell.grasp_task & (before.stage == Stage.EXECUTING), before.d_gt,
+                                   floor=self.config.planner.mode != "pure")
         state = self._advance(everyone, goal, grip, before, reward)
         state = self._geometry(everyone, state, reward)
         self.returns += reward

@@ -102,29 +102,36 @@ def observation(state: CellView) -> np.ndarray:
 
 
 def rl_goal_batch(tcp_pose: np.ndarray, action: np.ndarray, d_s: float, holding: np.ndarray | bool = False,
-                  d_gt: np.ndarray | float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                  d_gt: np.ndarray | float = 0.0, floor: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 6-8 for N cells: actions in [-1, 1]^7 scaled to ±D_S metres and ±D_S radians about the TCP,
     applied to the measured TCP poses and kept in the workspace envelope; the last entry opens (> 0).
     An interlock keeps the gripper closed while it ``holding`` a grabbed target (stage Executing of a
-    grab task): the avoiding policy never drops the part it carries."""
+    grab task): the avoiding policy never drops the part it carries.
+
+    ``floor``: the adaptive split's rule that the policy avoids and the geometry planner manipulates (no
+    lowering below RL_FLOOR, straight up only near the target). A policy that acts on every step (mode
+    ``pure``) must reach the table itself, so it goes without: with the floor no pure policy could ever
+    grasp, press or push anything, whatever its training budget."""
     a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
     goal = apply_delta(tcp_pose, a[..., :3] * d_s, a[..., 3:6] * d_s)
     goal[..., :3, 3] = np.clip(goal[..., :3, 3], WORKSPACE_LOW, WORKSPACE_HIGH)
     radius = np.linalg.norm(goal[..., :2, 3], axis=-1, keepdims=True)
     goal[..., :2, 3] *= np.maximum(1.0, MIN_RADIUS / np.maximum(radius, 1e-9))
-    # A centimetre of slack for the twin's tracking error.
-    low = (tcp_pose[..., 2, 3] < RL_FLOOR - 0.01) & (np.asarray(d_gt) < NEAR_TARGET)
-    goal[..., 2, 3] = np.maximum(goal[..., 2, 3], np.minimum(tcp_pose[..., 2, 3], RL_FLOOR))
-    goal[low, :2, 3] = tcp_pose[low, :2, 3]
-    goal[low, :3, :3] = tcp_pose[low, :3, :3]
+    if floor:
+        # A centimetre of slack for the twin's tracking error.
+        low = (tcp_pose[..., 2, 3] < RL_FLOOR - 0.01) & (np.asarray(d_gt) < NEAR_TARGET)
+        goal[..., 2, 3] = np.maximum(goal[..., 2, 3], np.minimum(tcp_pose[..., 2, 3], RL_FLOOR))
+        goal[low, :2, 3] = tcp_pose[low, :2, 3]
+        goal[low, :3, :3] = tcp_pose[low, :3, :3]
     return goal, (a[..., 6] > 0.0) & ~np.asarray(holding)
 
 
-def rl_goal(state: CellView, action: np.ndarray, d_s: float, grasp_task: bool) -> tuple[np.ndarray, bool]:
+def rl_goal(state: CellView, action: np.ndarray, d_s: float, grasp_task: bool,
+            floor: bool = True) -> tuple[np.ndarray, bool]:
     """``rl_goal_batch`` for one cell state."""
     holding = np.array([grasp_task and state.stage == Stage.EXECUTING])
     goal, gripper_open = rl_goal_batch(state.tcp_pose[None], np.asarray(action)[None], d_s, holding,
-                                       np.array([state.d_gt]))
+                                       np.array([state.d_gt]), floor)
     return goal[0], bool(gripper_open[0])
 
 

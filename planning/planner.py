@@ -48,7 +48,7 @@ class AdaptivePlanner:
 
     def policy_goal(self, view: CellView, action: np.ndarray) -> tuple[np.ndarray, bool]:
         """The policy's action (Eq. 6) as a TCP goal in the safety envelope, and the gripper command."""
-        return rl_goal(view, action, self.params.d_s, self.grasp_task)
+        return rl_goal(view, action, self.params.d_s, self.grasp_task, floor=self.params.mode != "pure")
 
     def joint_targets(self, tcp_goal: np.ndarray, q_now: np.ndarray, tcp_z: float) -> np.ndarray | None:
         """Joint targets toward ``tcp_goal`` within one step's joint travel; None where IK has no solution."""

@@ -98,6 +98,25 @@ def test_policy_avoidance_stays_out_of_the_fixtures():
     assert not opened[0]  # the interlock keeps a held part
 
 
+def test_a_pure_policy_reaches_the_table_itself():
+    """Without the floor no pure policy could ever grasp, press or push: the adaptive split's envelope kept every
+    goal at 10 cm or above (pure PPO scored 0% at any budget until the pure mode went without it)."""
+    from planning.planner import AdaptivePlanner
+    from twincell.spec import PlannerParams
+
+    high = down_pose([0.4, 0.0, RL_FLOOR + 0.01])[None]
+    down = np.array([[0, 0, -1.0, 0, 0, 0, 1.0]])
+    goal, _ = rl_goal_batch(high, down, 0.037, floor=False)
+    assert goal[0, 2, 3] == pytest.approx(RL_FLOOR + 0.01 - 0.037)
+    low = down_pose([0.4, 0.0, 0.03])[None]
+    goal, _ = rl_goal_batch(low, np.array([[1.0, 0, -1.0, 0, 0, 0, 1.0]]), 0.037, d_gt=np.array([0.01]), floor=False)
+    assert goal[0, 2, 3] == pytest.approx(0.012) and goal[0, 0, 3] > 0.4  # down to the workspace's floor, sideways
+    view = type("View", (), {"tcp_pose": high[0], "stage": 0, "d_gt": 0.2})()
+    for mode, lowest in (("pure", RL_FLOOR + 0.01 - 0.037), ("adaptive", RL_FLOOR)):
+        planner = AdaptivePlanner("button_press", PlannerParams(mode=mode))
+        assert planner.policy_goal(view, down[0])[0][2, 3] == pytest.approx(lowest)
+
+
 def _script_cells(cell: KinematicCell, steps: int = 200) -> None:
     """Drive every cell with the geometry planner alone for ``steps`` control steps."""
     n = cell.n
