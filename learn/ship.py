@@ -4,6 +4,12 @@ with its manifest (the exact commands, cell steps, wall-clock and evaluation of 
 
     python -m learn.ship --tasks all            # about 10-15 minutes a task on 2 cores
     python -m learn.ship --tasks pick_place --kinematic-steps 300000 --twin-steps 100000
+
+The paper's baselines (Table 2) ship the same way under ``learn/policies/baselines/METHOD/``, trained in the
+kinematic cell on both cores, with their learning curves beside them:
+
+    python -m learn.ship --method ppo --tasks cube_push --kinematic-steps 2000000 --twin-steps 0
+    python -m learn.ship --method ppo --tasks cube_push --from runs/cube_push_pure    # package a finished run
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ import time
 from pathlib import Path
 
 from learn.policy import file_sha256
-from learn.shipped import MANIFEST, POLICY_DIR, read_manifest
+from learn.shipped import METHODS, method_dir, read_manifest
 from twincell.spec import TASK_NAMES
 
 
@@ -32,36 +38,72 @@ def _run(cmd: list[str]) -> dict:
     return out
 
 
-def ship(task: str, runs: Path, kinematic_steps: int, twin_steps: int, episodes: int, seed: int) -> dict:
+def _package(task: str, method: str, stages: list[dict], commands: list[str], command: str, final: Path,
+             episodes: int, twin_stage: bool) -> dict:
+    """Copy a trained policy (and its learning curve) into the method's folder, evaluate it in the twin, and
+    return its manifest entry."""
+    folder = method_dir(method)
+    folder.mkdir(parents=True, exist_ok=True)
+    shipped = folder / f"{task}.policy"
+    shutil.copyfile(final, shipped)
+    curve = final.parent / "learning_curve.csv"
+    if method != "adaptive_ppo" and curve.is_file():
+        shutil.copyfile(curve, folder / f"{task}_learning_curve.csv")
+    mode = ["--mode", "pure"] if "pure" in METHODS[method] else []
+    evaluation = _run([sys.executable, "-m", "twincell.cli", "eval", "--task", task, "--policy", str(shipped),
+                       "--episodes", str(episodes), *mode, "--json"])
+    evaluation.pop("_wall")
+    first = stages[0]
+    return {
+        "file": shipped.name, "sha256": file_sha256(shipped), "method": method, "commands": commands,
+        "command": command, "cell_steps": sum(s["cell_steps"] for s in stages),
+        "cell_steps_by_stage": {"kinematic": first["cell_steps"],
+                                "twin": stages[1]["cell_steps"] if len(stages) > 1 else 0},
+        "wall_clock_s": round(sum(s["wall_clock_s"] for s in stages), 1),
+        "env": first["env"], "evaluation": evaluation, "reproducible": reproducibility(twin_stage),
+    }
+
+
+def ship(task: str, runs: Path, kinematic_steps: int, twin_steps: int, episodes: int, seed: int,
+         method: str = "adaptive_ppo") -> dict:
     twincell = [sys.executable, "-m", "twincell.cli"]
+    flags = METHODS[method]
+    name = task if method == "adaptive_ppo" else f"{task}_{method}"
     # Trained on the paper's switch (the policy is asked whenever D_ro <= D_T, near the target too), as
-    # the shipped files were; evaluated, like every session, with the task zone.
-    pre = ["train", "--task", task, "--backend", "kinematic", "--steps", str(kinematic_steps), "--seed", str(seed),
-           "--task-zone", "0", "-o", str(runs / f"{task}_kinematic"), "--json"]
+    # the shipped files were; evaluated, like every session, with the task zone. The baselines train on both
+    # cores (their budgets are the paper's millions of steps).
+    pre = ["train", "--task", task, *flags, "--backend", "kinematic", "--steps", str(kinematic_steps), "--seed",
+           str(seed), "--task-zone", "0", *(["--shards", "2"] if method != "adaptive_ppo" else []),
+           "-o", str(runs / f"{name}_kinematic"), "--json"]
     pre_summary = _run(twincell + pre)
-    fine = ["train", "--task", task, "--backend", "twin", "--steps", str(twin_steps), "--seed", str(seed),
-            "--task-zone", "0", "--init", str(runs / f"{task}_kinematic" / "policy.policy"), "-o", str(runs / task),
+    fine = ["train", "--task", task, *flags, "--backend", "twin", "--steps", str(twin_steps), "--seed", str(seed),
+            "--task-zone", "0", "--init", str(runs / f"{name}_kinematic" / "policy.policy"), "-o", str(runs / name),
             "--json"]
     fine_summary = _run(twincell + fine) if twin_steps > 0 else None
-    final = runs / task / "policy.policy" if fine_summary else runs / f"{task}_kinematic" / "policy.policy"
-    POLICY_DIR.mkdir(parents=True, exist_ok=True)
-    shipped = POLICY_DIR / f"{task}.policy"
-    shutil.copyfile(final, shipped)
-    evaluation = _run(twincell + ["eval", "--task", task, "--policy", str(shipped), "--episodes", str(episodes),
-                                  "--json"])
-    evaluation.pop("_wall")
+    final = runs / name / "policy.policy" if fine_summary else runs / f"{name}_kinematic" / "policy.policy"
     stages = [pre_summary] + ([fine_summary] if fine_summary else [])
-    return {
-        "file": shipped.name, "sha256": file_sha256(shipped),
-        "commands": ["twincell " + " ".join(pre)] + (["twincell " + " ".join(fine)] if fine_summary else []),
-        "command": f"python -m learn.ship --tasks {task} --kinematic-steps {kinematic_steps} --twin-steps {twin_steps}",
-        "cell_steps": sum(s["cell_steps"] for s in stages),
-        "cell_steps_by_stage": {"kinematic": pre_summary["cell_steps"],
-                                "twin": fine_summary["cell_steps"] if fine_summary else 0},
-        "wall_clock_s": round(sum(s["wall_clock_s"] for s in stages), 1),
-        "env": pre_summary["env"], "evaluation": evaluation,
-        "reproducible": reproducibility(twin_steps > 0),
-    }
+    method_flag = f" --method {method}" if method != "adaptive_ppo" else ""
+    return _package(task, method, stages, ["twincell " + " ".join(pre)] + (["twincell " + " ".join(fine)] if fine_summary else []),
+                    f"python -m learn.ship{method_flag} --tasks {task} --kinematic-steps {kinematic_steps} --twin-steps "
+                    f"{twin_steps}", final, episodes, twin_steps > 0)
+
+
+def ship_run(task: str, method: str, run: Path, episodes: int) -> dict:
+    """Package a finished ``twincell train`` run (its folder's ``train.json`` names the exact command)."""
+    summary_path = run / "train.json"
+    if not summary_path.is_file():
+        raise SystemExit(f"ship: {run} holds no finished training (no train.json); train with `twincell train ... -o {run}`")
+    summary = json.loads(summary_path.read_text())
+    if summary["task"] != task:
+        raise SystemExit(f"ship: {run} trained {summary['task']}, not {task}")
+    expected = {"ppo": ("ppo", "pure"), "adaptive_ppo": ("ppo", "adaptive"), "sac": ("sac", "pure"),
+                "adaptive_sac": ("sac", "adaptive")}[method]
+    if (summary["algo"], summary["mode"]) != expected:
+        raise SystemExit(f"ship: {run} trained {summary['algo']} in mode {summary['mode']}, but --method {method} is "
+                         f"{expected[0]} in mode {expected[1]}")
+    return _package(task, method, [summary], [summary["command"]],
+                    f"{summary['command']}; then python -m learn.ship --method {method} --tasks {task} --from {run}",
+                    run / "policy.policy", episodes, False)
 
 
 def reproducibility(twin_stage: bool) -> dict:
@@ -81,28 +123,41 @@ def reproducibility(twin_stage: bool) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--tasks", nargs="+", default=["all"])
+    parser.add_argument("--method", choices=tuple(METHODS), default="adaptive_ppo",
+                        help="the paper's method (default) or one of its Table 2 baselines")
     parser.add_argument("--runs", default="runs")
     parser.add_argument("--kinematic-steps", type=int, default=300_000)
     parser.add_argument("--twin-steps", type=int, default=100_000)
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--from", dest="run", metavar="RUN",
+                        help="package this finished training run (one task) instead of training")
     parser.add_argument("--eval-only", action="store_true",
                         help="re-evaluate the shipped files (after a change to the twin or the controller)")
     args = parser.parse_args()
     tasks = TASK_NAMES if args.tasks == ["all"] else args.tasks
-    manifest = read_manifest()
+    if args.run and len(tasks) != 1:
+        parser.error("--from RUN packages one task's run: name that one task with --tasks")
+    manifest = read_manifest(args.method)
+    path = method_dir(args.method) / "manifest.json"
     for task in tasks:
         if args.eval_only:
             entry = manifest["policies"][task]
+            mode = ["--mode", "pure"] if "pure" in METHODS[args.method] else []
             evaluation = _run([sys.executable, "-m", "twincell.cli", "eval", "--task", task, "--policy",
-                               str(POLICY_DIR / entry["file"]), "--episodes", str(args.episodes), "--json"])
+                               str(method_dir(args.method) / entry["file"]), "--episodes", str(args.episodes), *mode,
+                               "--json"])
             evaluation.pop("_wall")
             entry["evaluation"] = evaluation
             entry["reproducible"] = reproducibility(entry["cell_steps_by_stage"].get("twin", 0) > 0)
+        elif args.run:
+            entry = ship_run(task, args.method, Path(args.run), args.episodes)
         else:
-            entry = ship(task, Path(args.runs), args.kinematic_steps, args.twin_steps, args.episodes, args.seed)
+            entry = ship(task, Path(args.runs), args.kinematic_steps, args.twin_steps, args.episodes, args.seed,
+                         args.method)
         manifest.setdefault("policies", {})[task] = entry
-        MANIFEST.write_text(json.dumps(manifest, indent=2) + "\n")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(manifest, indent=2) + "\n")
         ev = entry["evaluation"]
         print(f"{task}: success {ev['success_rate']:.1%}, collision {ev['collision_rate']:.1%}, overtime "
               f"{ev['overtime_rate']:.1%}, {entry['cell_steps']:,} cell steps, {entry['wall_clock_s']:.0f} s")

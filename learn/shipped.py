@@ -8,16 +8,31 @@ from pathlib import Path
 
 from learn.policy import PolicyError, file_sha256
 
-__all__ = ["POLICY_DIR", "MANIFEST", "shipped_policy", "read_manifest"]
+__all__ = ["POLICY_DIR", "MANIFEST", "METHODS", "BASELINES", "method_dir", "shipped_policy", "read_manifest"]
 
 POLICY_DIR = Path(__file__).resolve().parent / "policies"
 MANIFEST = POLICY_DIR / "manifest.json"
+# The methods of the paper's Table 2 this project trains: the paper's own (adaptive PPO, shipped in POLICY_DIR) and
+# its baselines (each in POLICY_DIR/baselines/METHOD), as ``twincell train`` flags.
+METHODS = {"adaptive_ppo": [], "ppo": ["--mode", "pure"], "adaptive_sac": ["--algo", "sac"],
+           "sac": ["--algo", "sac", "--mode", "pure"]}
+BASELINES = POLICY_DIR / "baselines"
 
 
-def read_manifest() -> dict:
-    if not MANIFEST.is_file():
+def method_dir(method: str = "adaptive_ppo") -> Path:
+    """Where a method's shipped policies and their manifest live."""
+    if method not in METHODS:
+        from twincell.errors import UnknownNameError
+
+        raise UnknownNameError("method", method, tuple(METHODS))
+    return POLICY_DIR if method == "adaptive_ppo" else BASELINES / method
+
+
+def read_manifest(method: str = "adaptive_ppo") -> dict:
+    path = MANIFEST if method == "adaptive_ppo" else method_dir(method) / "manifest.json"
+    if not path.is_file():
         return {"policies": {}}
-    return json.loads(MANIFEST.read_text())
+    return json.loads(path.read_text())
 
 
 def shipped_policy(task: str) -> Path:

@@ -37,6 +37,12 @@ class TrainConfig:
     net_arch: tuple[int, ...] = (64, 64)
     init: str | None = None  # a policy file to start from (PPO): actor, critic and action noise
     shards: int = 1  # kinematic backend: processes the cells are split over (2 uses both cores)
+    # The hyper-parameters a baseline's sweep tunes (None: the paper's PPO settings, SAC's below): the initial
+    # learning rate (PPO's decays linearly to 0), the entropy coefficient (PPO: 0; SAC: "auto", tuned to a target
+    # entropy) and PPO's rollout, in transitions over all environments (the paper's buffer of 10,240).
+    learning_rate: float | None = None
+    ent_coef: float | None = None
+    rollout: int | None = None
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -47,8 +53,14 @@ class TrainConfig:
             raise ConfigError(f"--steps must be at least 1,000 cell steps, got {self.steps}")
         if self.n_envs < 1:
             raise ConfigError(f"n_envs must be at least 1, got {self.n_envs}")
-        if self.algo == "ppo" and PPO_PAPER["buffer_size"] % self.n_envs:
-            raise ConfigError(f"n_envs ({self.n_envs}) must divide PPO's buffer of {PPO_PAPER['buffer_size']}")
+        rollout = self.rollout or PPO_PAPER["buffer_size"]
+        if self.algo == "ppo" and (rollout % self.n_envs or rollout < PPO_PAPER["batch_size"]):
+            raise ConfigError(f"n_envs ({self.n_envs}) must divide PPO's rollout of {rollout} transitions, and the rollout "
+                              f"must hold at least one batch ({PPO_PAPER['batch_size']})")
+        if self.learning_rate is not None and not 0 < self.learning_rate < 1:
+            raise ConfigError(f"--learning-rate must lie in (0, 1), got {self.learning_rate}")
+        if self.ent_coef is not None and not 0 <= self.ent_coef < 1:
+            raise ConfigError(f"--ent-coef must lie in [0, 1), got {self.ent_coef}")
 
 
 def _make_env(config: EnvConfig, rank: int, seed: int):
@@ -176,8 +188,9 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, command: 
         vec = SubprocVecEnv(env_fns) if config.n_envs > 1 else DummyVecEnv(env_fns)
         vec.seed(config.seed)
     label = f"{config.env.planner.mode} {config.algo.upper()}"
+    hyper = {k: getattr(config, k) for k in ("learning_rate", "ent_coef", "rollout") if getattr(config, k) is not None}
     meta = {"task": config.env.task, "algo": config.algo, "mode": config.env.planner.mode, "label": label,
-            "env": config.env.to_dict(), "seed": config.seed, "backend": config.backend}
+            "env": config.env.to_dict(), "seed": config.seed, "backend": config.backend, **hyper}
     recorder = _Recorder(out, config.steps, config.checkpoint_every, meta, progress)
 
     class Hook(BaseCallback):
@@ -189,14 +202,15 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, command: 
 
     policy_kwargs = {"net_arch": list(config.net_arch)}
     if config.algo == "ppo":
-        lr0 = PPO_PAPER["learning_rate"]
-        model = PPO("MlpPolicy", vec, n_steps=PPO_PAPER["buffer_size"] // config.n_envs,
+        lr0 = config.learning_rate or PPO_PAPER["learning_rate"]
+        model = PPO("MlpPolicy", vec, n_steps=(config.rollout or PPO_PAPER["buffer_size"]) // config.n_envs,
                     batch_size=PPO_PAPER["batch_size"], learning_rate=lambda progress_left: lr0 * progress_left,
-                    gamma=PPO_PAPER["gamma"], seed=config.seed, device="cpu",
+                    gamma=PPO_PAPER["gamma"], ent_coef=config.ent_coef or 0.0, seed=config.seed, device="cpu",
                     policy_kwargs={**policy_kwargs, "log_std_init": -1.0})
     else:
-        model = SAC("MlpPolicy", vec, learning_rate=3e-4, buffer_size=300_000, batch_size=256, gamma=0.95,
-                    learning_starts=2_000, train_freq=1, gradient_steps=1, seed=config.seed, device="cpu",
+        model = SAC("MlpPolicy", vec, learning_rate=config.learning_rate or 3e-4, buffer_size=300_000, batch_size=256,
+                    gamma=0.95, learning_starts=2_000, train_freq=1, gradient_steps=1,
+                    ent_coef="auto" if config.ent_coef is None else config.ent_coef, seed=config.seed, device="cpu",
                     policy_kwargs=policy_kwargs)
     if config.init is not None:
         if config.algo != "ppo":
@@ -217,7 +231,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, command: 
     summary = {"policy": str(policy_path), "task": config.env.task, "algo": config.algo, "mode": config.env.planner.mode,
                "cell_steps": recorder.cell_steps, "agent_steps": recorder.agent_steps,
                "episodes": len(recorder.episodes), "wall_clock_s": round(wall, 1), "seed": config.seed,
-               "command": command or " ".join(sys.argv), "env": config.env.to_dict()}
+               "command": command or " ".join(sys.argv), "env": config.env.to_dict(), **hyper}
     (out / "train.json").write_text(json.dumps(summary, indent=2))
     return summary
 

@@ -37,3 +37,23 @@ def test_a_missing_shipped_policy_says_how_to_make_one(monkeypatch, tmp_path):
     with pytest.raises(Exception, match="twincell train --task cube_push"):
         shipped.shipped_policy("cube_push")
     assert POLICY_DIR.is_dir()
+
+
+def test_every_shipped_baseline_matches_its_manifest_and_was_trained_as_its_method_says():
+    """Table 2's baselines (``learn/policies/baselines/METHOD``): each file is the manifest's, its mode and algorithm
+    are the method's, its training command is recorded and its learning curve ships beside it."""
+    from learn.shipped import BASELINES, METHODS, method_dir
+
+    shipped = [(m, t) for m in METHODS if m != "adaptive_ppo" for t in read_manifest(m)["policies"]]
+    if not BASELINES.is_dir():
+        pytest.skip("no baseline shipped yet")
+    assert shipped, f"{BASELINES} holds no manifest entry"
+    for method, task in shipped:
+        entry = read_manifest(method)["policies"][task]
+        path = method_dir(method) / entry["file"]
+        assert file_sha256(path) == entry["sha256"] and entry["method"] == method
+        meta = load_policy(path, task).meta
+        assert meta["mode"] == ("pure" if "pure" in METHODS[method] else "adaptive")
+        assert "twincell train" in entry["commands"][0] and "learn.ship --method " + method in entry["command"]
+        assert (method_dir(method) / f"{task}_learning_curve.csv").is_file()
+        assert entry["evaluation"]["episodes"] == 200

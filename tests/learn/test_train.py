@@ -44,3 +44,27 @@ def test_sac_trains_and_its_policy_loads_squashed(tmp_path):
     assert policy.meta["squash"] and np.all(np.abs(action) < 1.0)
     checkpoints = sorted((tmp_path / "sac" / "checkpoints").glob("*.policy"))  # SAC's checkpoints are SAC's actor
     assert len(checkpoints) >= 2 and all(load_policy(c, "button_press").meta["squash"] for c in checkpoints)
+
+
+def test_the_sweeps_hyper_parameters_change_the_training_and_are_recorded(tmp_path):
+    """--learning-rate, --ent-coef and --rollout reach the learner (another policy from the same seed) and the run's
+    summary and policy header say what they were; the defaults are the paper's settings, bit for bit."""
+    import pytest
+
+    from learn.policy import load_policy
+    from twincell.errors import ConfigError
+
+    env = EnvConfig(spec=CellSpec(task="button_press"), planner=EnvConfig().planner.__class__(mode="pure"))
+    base = train(TrainConfig(env=env, steps=4096, seed=1, n_envs=16, rollout=2048), tmp_path / "base", progress=False)
+    same = train(TrainConfig(env=env, steps=4096, seed=1, n_envs=16, rollout=2048, learning_rate=3e-4, ent_coef=0.0),
+                 tmp_path / "same", progress=False)
+    tuned = train(TrainConfig(env=env, steps=4096, seed=1, n_envs=16, rollout=2048, learning_rate=1e-3, ent_coef=0.01),
+                  tmp_path / "tuned", progress=False)
+    assert all(torch.equal(x, y) for x, y in zip(_weights(base["policy"]), _weights(same["policy"])))
+    assert not all(torch.equal(x, y) for x, y in zip(_weights(base["policy"]), _weights(tuned["policy"])))
+    assert tuned["learning_rate"] == 1e-3 and tuned["ent_coef"] == 0.01 and tuned["rollout"] == 2048
+    assert load_policy(tuned["policy"], "button_press").meta["learning_rate"] == 1e-3
+    with pytest.raises(ConfigError, match="rollout"):
+        TrainConfig(env=env, n_envs=64, rollout=1000)
+    with pytest.raises(ConfigError, match="learning-rate"):
+        TrainConfig(env=env, learning_rate=2.0)

@@ -42,6 +42,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--shards", type=int, default=1,
                    help="kinematic backend: split the cells over this many processes (2 uses both cores)")
     p.add_argument("--init", help="policy file to start from (e.g. a kinematic pre-training, fine-tuned in the twin)")
+    p.add_argument("--learning-rate", type=float, help="initial learning rate (default 3e-4; PPO's decays to 0)")
+    p.add_argument("--ent-coef", type=float, help="entropy coefficient (default: PPO 0, SAC auto)")
+    p.add_argument("--rollout", type=int, help="PPO: transitions per update over all environments (default 10240)")
     p.add_argument("-o", "--output", required=True, help="run folder")
     p.add_argument("--json", action="store_true")
     add_env_options(p)
@@ -53,7 +56,8 @@ def run(args: argparse.Namespace) -> int:
 
     config = TrainConfig(env=env_config(args), algo=args.algo, steps=args.steps, seed=args.seed,
                          backend=args.backend, n_envs=args.n_envs if args.n_envs else (64 if args.backend == "kinematic" else 2),
-                         init=args.init, shards=args.shards)
+                         init=args.init, shards=args.shards, learning_rate=args.learning_rate, ent_coef=args.ent_coef,
+                         rollout=args.rollout)
     summary = train(config, args.output, progress=not args.json, command="twincell " + " ".join(sys.argv[1:]))
     if args.json:
         print(json.dumps(summary))

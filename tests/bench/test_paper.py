@@ -1,0 +1,69 @@
+"""The paper report (``bench/paper.py``): an entry is recomputed only when its inputs change, a stale result is
+shown as stale, the page carries every entry, Table 2 reads the shipped manifests, and the convergence rule."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def paper(tmp_path, monkeypatch):
+    spec = importlib.util.spec_from_file_location("paper_report", ROOT / "bench" / "paper.py")
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "paper_report", module)  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    monkeypatch.setattr(module, "DOCS", tmp_path)
+    monkeypatch.setattr(module, "CACHE", tmp_path / "paper")
+    monkeypatch.setattr(module, "PAGE", tmp_path / "paper.md")
+    return module
+
+
+def test_an_entry_is_cached_by_its_inputs_and_a_changed_input_makes_it_stale(paper, monkeypatch):
+    knob, calls = {"budget": 1000}, []
+
+    def compute(inputs):
+        calls.append(dict(inputs))
+        return {"value": inputs["budget"] * 2}
+
+    paper.ENTRIES.clear()
+    paper.entry("toy", "Toy: a doubled budget", lambda: dict(knob), lambda r, out: f"value {r['value']}")(compute)
+    toy = paper.ENTRIES["toy"]
+    assert paper.status(toy) == "not computed"
+    record = paper.run_entry(toy)
+    assert record["result"] == {"value": 2000} and record["command"] == "python bench/paper.py --only toy"
+    assert paper.status(toy) == "current" and len(calls) == 1
+    page = paper.write_page().read_text()
+    assert "## Toy: a doubled budget" in page and "value 2000" in page and "Stale" not in page
+    knob["budget"] = 5000
+    assert paper.status(toy) == "stale"
+    page = paper.write_page().read_text()
+    assert "value 2000" in page and "**Stale**" in page  # the old result, said to be old
+    monkeypatch.setattr("sys.argv", ["paper.py"])
+    assert paper.main() == 0 and len(calls) == 2 and paper.cached("toy")["result"] == {"value": 10000}
+    assert paper.main() == 0 and len(calls) == 2  # nothing changed: nothing recomputed
+    monkeypatch.setattr("sys.argv", ["paper.py", "--only", "toy"])
+    assert paper.main() == 0 and len(calls) == 3  # --only reruns it
+
+
+def test_table2_reads_every_shipped_manifest_and_marks_where_the_paper_is_beaten(paper, tmp_path):
+    result = paper._table2_compute(paper._table2_inputs())
+    adaptive = result["rows"]["adaptive_ppo"]
+    assert set(adaptive) == set(paper.TASKS) and all(c["episodes"] == 200 for c in adaptive.values())
+    text = paper._table2_render(result, tmp_path)
+    assert text.count("| Adaptive PPO |") == 1 and "not trained" in text  # the Improved rows are not trained yet
+    beats = sum(c["success_rate"] >= paper.PAPER_TABLE2["adaptive_ppo"][t][0] for t, c in adaptive.items())
+    assert text.split("| Adaptive PPO |")[1].split("\n")[0].count("**") == 2 * beats
+    assert "python -m learn.ship" in text
+
+
+def test_the_convergence_step_is_where_the_curve_settles_at_its_final_level(paper):
+    steps = [1, 2, 3, 4, 5, 6, 7, 8, 9, 10]
+    assert paper.convergence_step(steps, [0, 0.2, 0.5, 0.9, 0.97, 1, 1, 1, 1, 1]) == 5
+    assert paper.convergence_step(steps, [0, 0.96, 0.5, 1, 1, 1, 1, 1, 1, 1]) == 4  # a dip after a peak counts
+    assert paper.convergence_step([], []) is None
