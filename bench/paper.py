@@ -78,7 +78,7 @@ class Entry:
     name: str
     title: str
     inputs: Callable[[], dict]
-    compute: Callable[[dict], dict]
+    compute: Callable[..., dict]  # (inputs, train) -> result
     render: Callable[[dict, Path], str]
 
 
@@ -86,10 +86,64 @@ ENTRIES: dict[str, Entry] = {}
 
 
 def entry(name: str, title: str, inputs: Callable[[], dict], render: Callable[[dict, Path], str]):
-    def register(compute: Callable[[dict], dict]):
+    def register(compute: Callable[..., dict]):
         ENTRIES[name] = Entry(name, title, inputs, compute, render)
         return compute
     return register
+
+
+# -- what each row trains, and where it ships ------------------------------------------------------------------------
+# A row of Table 2 is a method (on the 1D plate), a row of Table 3 a scenario (adaptive PPO); each cell is one shipped
+# policy, trained and evaluated by ``python -m learn.ship`` with these arguments (``--train`` ships a missing cell).
+TABLE3_NAMES = {"plate-large_1d": "Obstacle plate (20×10 cm)", "bar_1d": "Obstacle bar (5×20 cm)",
+                "plate_2d": "2D obstacle", "plate_3d": "3D obstacle"}
+PAPER_TABLE3 = {
+    "plate-large_1d": {"pick_place": (0.895, 0.022, 640.5), "drawer_open": (0.99, 0.007, 363.7),
+                       "light_switch": (0.95, 0.015, 353.3), "button_press": (0.935, 0.017, 361.3),
+                       "cube_push": (0.965, 0.013, 433.1)},
+    "bar_1d": {"pick_place": (0.93, 0.018, 618.4), "drawer_open": (0.965, 0.013, 398.9),
+               "light_switch": (0.94, 0.017, 362.3), "button_press": (0.965, 0.013, 377.3),
+               "cube_push": (0.97, 0.012, 412.9)},
+    "plate_2d": {"pick_place": (0.915, 0.020, 622.7), "drawer_open": (0.96, 0.014, 406.3),
+                 "light_switch": (0.935, 0.017, 345.0), "button_press": (0.95, 0.015, 417.9),
+                 "cube_push": (0.975, 0.011, 423.5)},
+    "plate_3d": {"pick_place": (0.895, 0.022, 640.2), "drawer_open": (0.925, 0.019, 428.1),
+                 "light_switch": (0.905, 0.021, 334.4), "button_press": (0.955, 0.015, 445.7),
+                 "cube_push": (0.93, 0.018, 459.6)},
+}
+_ADAPTIVE = {"default": ["--kinematic-steps", "300000", "--twin-steps", "0"],
+             "pick_place": ["--kinematic-steps", "300000", "--twin-steps", "200000"]}
+PLAN = {  # (method, scenario) -> task (or "default") -> learn.ship arguments
+    ("adaptive_ppo", None): _ADAPTIVE,
+    ("ppo", None): {"default": ["--kinematic-steps", "2000000", "--twin-steps", "0"],
+                    "button_press": ["--kinematic-steps", "1000000", "--twin-steps", "0"],
+                    "pick_place": ["--kinematic-steps", "5000000", "--twin-steps", "0"]},
+    ("adaptive_sac", None): {"default": ["--kinematic-steps", "1000000", "--twin-steps", "0"]},
+    ("sac", None): {"default": ["--kinematic-steps", "1000000", "--twin-steps", "0"]},
+    **{("adaptive_ppo", scenario): _ADAPTIVE for scenario in TABLE3_NAMES},
+}
+
+
+def ship_command(method: str, scenario: str | None, task: str) -> list[str]:
+    plan = PLAN[(method, scenario)]
+    cell = []
+    if scenario is not None:
+        obstacle, motion = scenario.rsplit("_", 1)
+        cell = ["--obstacle", obstacle, "--motion", motion]
+    return [sys.executable, "-m", "learn.ship", "--method", method, "--tasks", task, *cell,
+            *plan.get(task, plan["default"])]
+
+
+def ship_missing(keys: list[tuple[str, str | None]]) -> None:
+    """Train, evaluate and ship every planned cell of these rows that has no manifest entry yet (hours: the budgets
+    are millions of cell steps); a cell that fails stops the run, and the cells shipped before it stay."""
+    for method, scenario in keys:
+        have = _manifest(method, scenario)
+        for task in TASKS:
+            if task not in have:
+                cmd = ship_command(method, scenario, task)
+                print(f"paper: shipping {method} {scenario or ''} {task}: {' '.join(cmd[1:])}", file=sys.stderr)
+                subprocess.run(cmd, cwd=ROOT, check=True)
 
 
 # -- shared inputs --------------------------------------------------------------------------------------------------
@@ -97,12 +151,12 @@ def _sha(path: Path) -> str | None:
     return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
 
 
-def _manifests() -> dict:
-    return {m: _sha(method_dir(m) / "manifest.json") for m in METHODS}
+def _manifest_path(method: str, scenario: str | None = None) -> Path:
+    return method_dir(method, scenario) / "manifest.json"
 
 
-def _manifest(method: str) -> dict:
-    path = method_dir(method) / "manifest.json"
+def _manifest(method: str, scenario: str | None = None) -> dict:
+    path = _manifest_path(method, scenario)
     return json.loads(path.read_text())["policies"] if path.is_file() else {}
 
 
@@ -114,36 +168,46 @@ def _relative(path: Path) -> str:
     return path.relative_to(DOCS).as_posix()
 
 
-# -- Table 2 and Fig. 10: the shipped policies' 200-episode twin evaluations ----------------------------------------
-def _table2_inputs() -> dict:
-    return {"manifests": _manifests(), "episodes": 200}
+TABLE2_ROWS = [(m, None) for m in METHODS]
+TABLE3_ROWS = [("adaptive_ppo", s) for s in TABLE3_NAMES]
 
 
-def _table2_compute(inputs: dict) -> dict:
-    rows = {}
-    for method in METHODS:
+def _row_key(method: str, scenario: str | None) -> str:
+    return method if scenario is None else scenario
+
+
+# -- Tables 2 and 3, Fig. 10: the shipped policies' 200-episode twin evaluations ------------------------------------
+def _rows_inputs(rows: list) -> dict:
+    return {"manifests": {_row_key(*r): _sha(_manifest_path(*r)) for r in rows}, "episodes": 200,
+            "plan": {_row_key(*r): PLAN[r] for r in rows}}
+
+
+def _rows_compute(rows: list, train: bool) -> dict:
+    if train:
+        ship_missing(rows)
+    out = {}
+    for method, scenario in rows:
         cells = {}
-        for task, e in _manifest(method).items():
+        for task, e in _manifest(method, scenario).items():
             ev = e["evaluation"]
             cells[task] = {k: ev[k] for k in ("episodes", "success_rate", "success_se", "collision_rate",
                                                "overtime_rate", "mean_steps", "steps_se")}
             cells[task].update(command=e["command"], cell_steps=e["cell_steps"], wall_clock_s=e["wall_clock_s"],
                                sha256=e["sha256"])
-        rows[method] = cells
-    return {"rows": rows}
+        out[_row_key(method, scenario)] = cells
+    return {"rows": out}
 
 
-def _table2_render(result: dict, out: Path) -> str:
-    lines = ["Success ± SE (mean completion steps of the successful episodes), 200 fresh-seed episodes per cell in the "
-             "SAPIEN twin, 1D plate; the paper's value below ours. **Bold**: at or above the paper's success.", "",
-             "| method | " + " | ".join(TASKS) + " |", "|---|" + "---|" * len(TASKS)]
+def _table(result: dict, names: dict, paper: dict, intro: str) -> str:
+    lines = [intro + " The paper's value below ours. **Bold**: at or above the paper's success.", "",
+             "| | " + " | ".join(TASKS) + " |", "|---|" + "---|" * len(TASKS)]
     misses, absent = [], []
-    for method, name in METHOD_NAMES.items():
-        cells = result["rows"].get(method, {})
-        row, paper = [], []
+    for key, name in names.items():
+        cells = result["rows"].get(key, {})
+        row, theirs = [], []
         for task in TASKS:
-            p = PAPER_TABLE2[method][task]
-            paper.append(f"paper {p[0]:.1%} ({p[2]:.1f})")
+            p = paper[key][task]
+            theirs.append(f"paper {p[0]:.1%} ({p[2]:.1f})")
             c = cells.get(task)
             if c is None:
                 row.append("not trained")
@@ -158,18 +222,29 @@ def _table2_render(result: dict, out: Path) -> str:
         if not cells:
             absent.append(name)
         lines.append(f"| {name} | " + " | ".join(row) + " |")
-        lines.append("| | " + " | ".join(paper) + " |")
-    lines += ["", "How each row was made (the manifests in `learn/policies/` and `learn/policies/baselines/METHOD/`):", ""]
-    for method, cells in result["rows"].items():
+        lines.append("| | " + " | ".join(theirs) + " |")
+    lines += ["", "How each cell was made (its manifest entry; the policies ship under `learn/policies/`):", ""]
+    for key, name in names.items():
         for task in TASKS:
-            if task in cells:
-                c = cells[task]
-                lines.append(f"- {METHOD_NAMES[method]}, {task}: {c['cell_steps']:,} cell steps, {c['wall_clock_s']:.0f} s "
-                             f"of training; `{c['command']}`")
-    lines += ["", "Where ours misses the paper's: " + ("; ".join(misses) if misses else "nowhere among the rows trained") + "."]
+            c = result["rows"].get(key, {}).get(task)
+            if c:
+                lines.append(f"- {name}, {task}: {c['cell_steps']:,} cell steps, {c['wall_clock_s']:.0f} s of training; "
+                             f"`{c['command']}`")
+    lines += ["", "Where ours misses the paper's: " + ("; ".join(misses) if misses else "nowhere among the cells trained") + "."]
     if absent:
-        lines.append(f"Not trained yet: {', '.join(absent)}.")
+        lines.append(f"Not trained yet: {', '.join(absent)} (`python bench/paper.py --only ENTRY --train` ships the "
+                     "missing cells of the rows this project trains with the budgets in `bench/paper.py`'s PLAN).")
     return "\n".join(lines)
+
+
+def _table2_render(result: dict, out: Path) -> str:
+    return _table(result, METHOD_NAMES, PAPER_TABLE2, "Table 2: success ± SE (mean completion steps of the successful "
+                  "episodes), 200 fresh-seed episodes per cell in the SAPIEN twin, 1D plate.")
+
+
+def _table3_render(result: dict, out: Path) -> str:
+    return _table(result, TABLE3_NAMES, PAPER_TABLE3, "Table 3: adaptive PPO trained and evaluated in each scenario; "
+                  "success ± SE (mean completion steps), 200 fresh-seed episodes per cell in the SAPIEN twin.")
 
 
 def _fig10_render(result: dict, out: Path) -> str:
@@ -204,27 +279,29 @@ def _fig10_render(result: dict, out: Path) -> str:
     return "\n".join(lines)
 
 
-entry("table2", "Table 2: success and completion steps of the six methods", _table2_inputs, _table2_render)(_table2_compute)
-entry("fig10", "Fig. 10: collision and overtime rates per method and task", _table2_inputs, _fig10_render)(_table2_compute)
+def _grid(name: str, title: str, rows: list, render) -> None:
+    ENTRIES[name] = Entry(name, title, lambda: _rows_inputs(rows), lambda inputs, train=False: _rows_compute(rows, train),
+                          render)
 
 
-# -- Fig. 9: learning curves ----------------------------------------------------------------------------------------
+_grid("table2", "Table 2: success and completion steps of the six methods", TABLE2_ROWS, _table2_render)
+_grid("fig10", "Fig. 10: collision and overtime rates per method and task", TABLE2_ROWS, _fig10_render)
+_grid("table3", "Table 3: adaptive PPO on the large plate, the bar, 2D and 3D motion", TABLE3_ROWS, _table3_render)
+
+
+# -- Figs. 9 and 13: learning curves --------------------------------------------------------------------------------
 CONVERGENCE = ("the first logged step from which the training success rate (last 100 episodes) stays within 5 points "
                "of its final level (the mean of the last tenth of the curve)")
 
 
-def _curve_files() -> dict[str, Path]:
+def _curve_files(rows: list) -> dict[str, Path]:
     files = {}
-    for method in METHODS:
+    for method, scenario in rows:
         for task in TASKS:
-            path = method_dir(method) / f"{task}_learning_curve.csv"
+            path = method_dir(method, scenario) / f"{task}_learning_curve.csv"
             if path.is_file():
-                files[f"{method}/{task}"] = path
+                files[f"{_row_key(method, scenario)}/{task}"] = path
     return files
-
-
-def _fig9_inputs() -> dict:
-    return {"curves": {k: _sha(p) for k, p in _curve_files().items()}, "rule": CONVERGENCE}
 
 
 def convergence_step(steps: list[float], success: list[float]) -> float | None:
@@ -239,19 +316,19 @@ def convergence_step(steps: list[float], success: list[float]) -> float | None:
     return steps[-1]
 
 
-def _fig9_compute(inputs: dict) -> dict:
+def _curves_compute(rows: list) -> dict:
     curves = {}
-    for key, path in _curve_files().items():
+    for key, path in _curve_files(rows).items():
         with open(path) as f:
-            rows = list(csv.DictReader(f))
-        steps = [float(r["cell_steps"]) for r in rows]
-        success = [float(r["success_rate"]) for r in rows]
-        curves[key] = {"steps": steps, "success": success, "return": [float(r["mean_return"]) for r in rows],
+            data = list(csv.DictReader(f))
+        steps = [float(r["cell_steps"]) for r in data]
+        success = [float(r["success_rate"]) for r in data]
+        curves[key] = {"steps": steps, "success": success, "return": [float(r["mean_return"]) for r in data],
                        "converged_at": convergence_step(steps, success), "final": success[-1] if success else None}
     return {"curves": curves}
 
 
-def _fig9_render(result: dict, out: Path) -> str:
+def _curves_render(result: dict, out: Path, names: dict, png_name: str, label: str) -> str:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -259,14 +336,14 @@ def _fig9_render(result: dict, out: Path) -> str:
 
     curves = result["curves"]
     if not curves:
-        return "No learning curve is shipped yet (they ship beside the baselines' policies)."
+        return "No learning curve is shipped yet (curves ship beside the policies of the rows this project trains)."
     fig, axes = plt.subplots(1, len(TASKS), figsize=(16, 3.4), sharey=True)
     for ax, task in zip(axes, TASKS):
         for key, c in sorted(curves.items()):
-            method, t = key.split("/")
+            row, t = key.split("/")
             if t != task:
                 continue
-            line, = ax.plot([s / 1e6 for s in c["steps"]], c["success"], label=METHOD_NAMES[method].split(" (")[0])
+            line, = ax.plot([s / 1e6 for s in c["steps"]], c["success"], label=names[row].split(" (")[0])
             if c["converged_at"] is not None:
                 i = c["steps"].index(c["converged_at"])
                 ax.plot([c["converged_at"] / 1e6], [c["success"][i]], "o", color=line.get_color(), markersize=7,
@@ -277,32 +354,39 @@ def _fig9_render(result: dict, out: Path) -> str:
     axes[0].set_ylabel("training success (last 100 episodes)")
     labels = {}
     for ax in axes:
-        for handle, label in zip(*ax.get_legend_handles_labels()):
-            labels.setdefault(label, handle)
+        for handle, text in zip(*ax.get_legend_handles_labels()):
+            labels.setdefault(text, handle)
     fig.legend(list(labels.values()), list(labels), loc="lower right", fontsize=7)
     fig.tight_layout()
-    png = out / "fig9.png"
+    png = out / png_name
     fig.savefig(png, dpi=110)
     plt.close(fig)
-    lines = [f"![Fig. 9]({_relative(png)})", "", f"Convergence step (the dots): {CONVERGENCE}.", "",
-             "| method | task | budget (cell steps) | converged at | final training success |", "|---|---|---|---|---|"]
+    lines = [f"![{label}]({_relative(png)})", "", f"Convergence step (the dots): {CONVERGENCE}.", "",
+             "| row | task | budget (cell steps) | converged at | final training success |", "|---|---|---|---|---|"]
     for key, c in sorted(curves.items()):
-        method, task = key.split("/")
-        lines.append(f"| {METHOD_NAMES[method]} | {task} | {c['steps'][-1]:,.0f} | {c['converged_at']:,.0f} | "
-                     f"{_pct(c['final'])} |")
+        row, task = key.split("/")
+        lines.append(f"| {names[row]} | {task} | {c['steps'][-1]:,.0f} | {c['converged_at']:,.0f} | {_pct(c['final'])} |")
     return "\n".join(lines)
 
 
-entry("fig9", "Fig. 9: learning curves with the convergence step", _fig9_inputs, _fig9_render)(_fig9_compute)
+def _curves(name: str, title: str, rows: list, names: dict, png: str, label: str) -> None:
+    ENTRIES[name] = Entry(name, title, lambda: {"curves": {k: _sha(p) for k, p in _curve_files(rows).items()},
+                                                "rule": CONVERGENCE},
+                          lambda inputs, train=False: _curves_compute(rows),
+                          lambda result, out: _curves_render(result, out, names, png, label))
+
+
+_curves("fig9", "Fig. 9: learning curves with the convergence step", TABLE2_ROWS, METHOD_NAMES, "fig9.png", "Fig. 9")
+_curves("fig13", "Fig. 13: learning curves of the scenarios", TABLE3_ROWS, TABLE3_NAMES, "fig13.png", "Fig. 13")
 
 
 # -- Table 4: closed loop with perception in the loop ---------------------------------------------------------------
 def _table4_inputs() -> dict:
-    return {"manifest": _manifests()["adaptive_ppo"], "episodes": 30, "motions": ["1d", "2d"], "seed": 0,
+    return {"manifest": _sha(_manifest_path("adaptive_ppo")), "episodes": 30, "motions": ["1d", "2d"], "seed": 0,
             "command": "python bench/bench_closed_loop.py --episodes 30 --motions 1d 2d"}
 
 
-def _table4_compute(inputs: dict) -> dict:
+def _table4_compute(inputs: dict, train: bool = False) -> dict:
     import tempfile
 
     sys.path.insert(0, str(ROOT / "bench"))
@@ -348,7 +432,7 @@ def _fig8_inputs() -> dict:
     return {"files": {name: _sha(DOCS / name) for name in (*FIG8, "tuning.md")}}
 
 
-def _fig8_compute(inputs: dict) -> dict:
+def _fig8_compute(inputs: dict, train: bool = False) -> dict:
     missing = [n for n, sha in inputs["files"].items() if sha is None]
     if missing:
         raise SystemExit(f"paper: fig8 needs {missing} in docs/ (written by `twincell tune ... --report docs`)")
@@ -392,12 +476,12 @@ def status(e: Entry) -> str:
     return "current" if record["inputs_hash"] == _hash(e.inputs()) else "stale"
 
 
-def run_entry(e: Entry) -> dict:
+def run_entry(e: Entry, train: bool = False) -> dict:
     inputs = e.inputs()
     print(f"paper: computing {e.name} ...", file=sys.stderr)
     record = {"name": e.name, "inputs": inputs, "inputs_hash": _hash(inputs), "revision": _revision(),
               "computed_at": datetime.date.today().isoformat(), "command": f"python bench/paper.py --only {e.name}",
-              "result": e.compute(inputs)}
+              "result": e.compute(inputs, train)}
     CACHE.mkdir(parents=True, exist_ok=True)
     path = CACHE / f"{e.name}.json"
     tmp = path.with_suffix(".tmp")
@@ -411,8 +495,8 @@ def write_page() -> Path:
     lines = ["# The paper's evaluation, regenerated", "",
              "Written by `python bench/paper.py` (do not edit: edit the entries in `bench/paper.py`). Each section "
              "states the revision and date its numbers were computed at, and whether its inputs have changed since.",
-             "", "Not here yet (issue 21): the Improved SAC and Improved PPO rows, Table 3 and Fig. 13 (the large plate, "
-             "the bar, 2D and 3D), Fig. 11 (the reward factor α), adaptive PPO over 5 training seeds.", ""]
+             "", "Not here yet (issue 21): the Improved SAC and Improved PPO rows, Fig. 11 (the reward factor α), adaptive "
+             "PPO over 5 training seeds.", ""]
     for e in ENTRIES.values():
         record = cached(e.name)
         lines += [f"## {e.title}", ""]
@@ -431,6 +515,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--only", action="append", choices=tuple(ENTRIES), help="recompute this entry (repeatable)")
     p.add_argument("--render", action="store_true", help="write the page from the cached results only")
+    p.add_argument("--train", action="store_true",
+                   help="ship the missing cells of the tables' rows first (python -m learn.ship with PLAN's budgets)")
     p.add_argument("--list", action="store_true", help="the entries and their cache state")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
@@ -445,7 +531,7 @@ def main() -> int:
     if not args.render:
         names = args.only or [n for n, e in ENTRIES.items() if status(e) != "current"]
         for name in names:
-            run_entry(ENTRIES[name])
+            run_entry(ENTRIES[name], args.train)
     print(write_page())
     return 0
 

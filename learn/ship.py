@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from learn.policy import file_sha256
-from learn.shipped import METHODS, method_dir, read_manifest
+from learn.shipped import METHODS, method_dir, read_manifest, scenario_name
 from twincell.spec import TASK_NAMES
 
 
@@ -39,19 +39,19 @@ def _run(cmd: list[str]) -> dict:
 
 
 def _package(task: str, method: str, stages: list[dict], commands: list[str], command: str, final: Path,
-             episodes: int, twin_stage: bool) -> dict:
-    """Copy a trained policy (and its learning curve) into the method's folder, evaluate it in the twin, and
-    return its manifest entry."""
-    folder = method_dir(method)
+             episodes: int, twin_stage: bool, cell: list[str] = ()) -> dict:
+    """Copy a trained policy (and its learning curve) into the method's folder, evaluate it in the twin (in the
+    cell ``cell`` names: ``--obstacle``, ``--motion``), and return its manifest entry."""
+    folder = method_dir(method, _scenario(cell))
     folder.mkdir(parents=True, exist_ok=True)
     shipped = folder / f"{task}.policy"
     shutil.copyfile(final, shipped)
     curve = final.parent / "learning_curve.csv"
-    if method != "adaptive_ppo" and curve.is_file():
+    if (method != "adaptive_ppo" or cell) and curve.is_file():
         shutil.copyfile(curve, folder / f"{task}_learning_curve.csv")
     mode = ["--mode", "pure"] if "pure" in METHODS[method] else []
     evaluation = _run([sys.executable, "-m", "twincell.cli", "eval", "--task", task, "--policy", str(shipped),
-                       "--episodes", str(episodes), *mode, "--json"])
+                       "--episodes", str(episodes), *mode, *cell, "--json"])
     evaluation.pop("_wall")
     first = stages[0]
     return {
@@ -64,11 +64,21 @@ def _package(task: str, method: str, stages: list[dict], commands: list[str], co
     }
 
 
+def _cell(obstacle: str, motion: str) -> list[str]:
+    """The ``train``/``eval`` flags of a Table 3 scenario (none for the 1D plate)."""
+    return [] if scenario_name(obstacle, motion) is None else ["--obstacle", obstacle, "--motion", motion]
+
+
+def _scenario(cell: list[str]) -> str | None:
+    return None if not cell else scenario_name(cell[1], cell[3])
+
+
 def ship(task: str, runs: Path, kinematic_steps: int, twin_steps: int, episodes: int, seed: int,
-         method: str = "adaptive_ppo") -> dict:
+         method: str = "adaptive_ppo", obstacle: str = "plate", motion: str = "1d") -> dict:
     twincell = [sys.executable, "-m", "twincell.cli"]
-    flags = METHODS[method]
-    name = task if method == "adaptive_ppo" else f"{task}_{method}"
+    cell = _cell(obstacle, motion)
+    flags = METHODS[method] + cell
+    name = "_".join([task] + ([method] if method != "adaptive_ppo" else []) + ([_scenario(cell)] if cell else []))
     # Trained on the paper's switch (the policy is asked whenever D_ro <= D_T, near the target too), as
     # the shipped files were; evaluated, like every session, with the task zone. The baselines train on both
     # cores (their budgets are the paper's millions of steps).
@@ -82,13 +92,13 @@ def ship(task: str, runs: Path, kinematic_steps: int, twin_steps: int, episodes:
     fine_summary = _run(twincell + fine) if twin_steps > 0 else None
     final = runs / name / "policy.policy" if fine_summary else runs / f"{name}_kinematic" / "policy.policy"
     stages = [pre_summary] + ([fine_summary] if fine_summary else [])
-    method_flag = f" --method {method}" if method != "adaptive_ppo" else ""
+    extra = (f" --method {method}" if method != "adaptive_ppo" else "") + (" " + " ".join(cell) if cell else "")
     return _package(task, method, stages, ["twincell " + " ".join(pre)] + (["twincell " + " ".join(fine)] if fine_summary else []),
-                    f"python -m learn.ship{method_flag} --tasks {task} --kinematic-steps {kinematic_steps} --twin-steps "
-                    f"{twin_steps}", final, episodes, twin_steps > 0)
+                    f"python -m learn.ship{extra} --tasks {task} --kinematic-steps {kinematic_steps} --twin-steps "
+                    f"{twin_steps}", final, episodes, twin_steps > 0, cell)
 
 
-def ship_run(task: str, method: str, run: Path, episodes: int) -> dict:
+def ship_run(task: str, method: str, run: Path, episodes: int, scenario: str | None = None) -> dict:
     """Package a finished ``twincell train`` run (its folder's ``train.json`` names the exact command)."""
     summary_path = run / "train.json"
     if not summary_path.is_file():
@@ -101,9 +111,14 @@ def ship_run(task: str, method: str, run: Path, episodes: int) -> dict:
     if (summary["algo"], summary["mode"]) != expected:
         raise SystemExit(f"ship: {run} trained {summary['algo']} in mode {summary['mode']}, but --method {method} is "
                          f"{expected[0]} in mode {expected[1]}")
+    cell = _cell(summary["env"]["obstacle"], summary["env"]["motion"])
+    if _scenario(cell) != scenario:
+        raise SystemExit(f"ship: {run} trained on {summary['env']['obstacle']} {summary['env']['motion']}: pass the "
+                         "same --obstacle and --motion")
+    extra = " " + " ".join(cell) if cell else ""
     return _package(task, method, [summary], [summary["command"]],
-                    f"{summary['command']}; then python -m learn.ship --method {method} --tasks {task} --from {run}",
-                    run / "policy.policy", episodes, False)
+                    f"{summary['command']}; then python -m learn.ship --method {method} --tasks {task}{extra} --from {run}",
+                    run / "policy.policy", episodes, False, cell)
 
 
 def reproducibility(twin_stage: bool) -> dict:
@@ -125,6 +140,8 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="+", default=["all"])
     parser.add_argument("--method", choices=tuple(METHODS), default="adaptive_ppo",
                         help="the paper's method (default) or one of its Table 2 baselines")
+    parser.add_argument("--obstacle", default="plate", help="a Table 3 scenario's obstacle (plate-large, bar)")
+    parser.add_argument("--motion", default="1d", help="a Table 3 scenario's motion (2d, 3d)")
     parser.add_argument("--runs", default="runs")
     parser.add_argument("--kinematic-steps", type=int, default=300_000)
     parser.add_argument("--twin-steps", type=int, default=100_000)
@@ -138,23 +155,25 @@ def main() -> None:
     tasks = TASK_NAMES if args.tasks == ["all"] else args.tasks
     if args.run and len(tasks) != 1:
         parser.error("--from RUN packages one task's run: name that one task with --tasks")
-    manifest = read_manifest(args.method)
-    path = method_dir(args.method) / "manifest.json"
+    scenario = scenario_name(args.obstacle, args.motion)
+    manifest = read_manifest(args.method, scenario)
+    path = method_dir(args.method, scenario) / "manifest.json"
+    cell = _cell(args.obstacle, args.motion)
     for task in tasks:
         if args.eval_only:
             entry = manifest["policies"][task]
             mode = ["--mode", "pure"] if "pure" in METHODS[args.method] else []
             evaluation = _run([sys.executable, "-m", "twincell.cli", "eval", "--task", task, "--policy",
-                               str(method_dir(args.method) / entry["file"]), "--episodes", str(args.episodes), *mode,
-                               "--json"])
+                               str(method_dir(args.method, scenario) / entry["file"]), "--episodes",
+                               str(args.episodes), *mode, *cell, "--json"])
             evaluation.pop("_wall")
             entry["evaluation"] = evaluation
             entry["reproducible"] = reproducibility(entry["cell_steps_by_stage"].get("twin", 0) > 0)
         elif args.run:
-            entry = ship_run(task, args.method, Path(args.run), args.episodes)
+            entry = ship_run(task, args.method, Path(args.run), args.episodes, scenario)
         else:
             entry = ship(task, Path(args.runs), args.kinematic_steps, args.twin_steps, args.episodes, args.seed,
-                         args.method)
+                         args.method, args.obstacle, args.motion)
         manifest.setdefault("policies", {})[task] = entry
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(manifest, indent=2) + "\n")

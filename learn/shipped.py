@@ -8,7 +8,8 @@ from pathlib import Path
 
 from learn.policy import PolicyError, file_sha256
 
-__all__ = ["POLICY_DIR", "MANIFEST", "METHODS", "BASELINES", "method_dir", "shipped_policy", "read_manifest"]
+__all__ = ["POLICY_DIR", "MANIFEST", "METHODS", "BASELINES", "SCENARIOS", "scenario_name", "method_dir", "shipped_policy",
+           "read_manifest"]
 
 POLICY_DIR = Path(__file__).resolve().parent / "policies"
 MANIFEST = POLICY_DIR / "manifest.json"
@@ -17,19 +18,35 @@ MANIFEST = POLICY_DIR / "manifest.json"
 METHODS = {"adaptive_ppo": [], "ppo": ["--mode", "pure"], "adaptive_sac": ["--algo", "sac"],
            "sac": ["--algo", "sac", "--mode", "pure"]}
 BASELINES = POLICY_DIR / "baselines"
+# The paper's Table 3 cells: adaptive PPO trained and evaluated on another obstacle or motion than the 1D plate,
+# shipped in POLICY_DIR/scenarios/OBSTACLE_MOTION.
+SCENARIOS = {"plate-large_1d": ("plate-large", "1d"), "bar_1d": ("bar", "1d"), "plate_2d": ("plate", "2d"),
+             "plate_3d": ("plate", "3d")}
 
 
-def method_dir(method: str = "adaptive_ppo") -> Path:
-    """Where a method's shipped policies and their manifest live."""
+def scenario_name(obstacle: str = "plate", motion: str = "1d") -> str | None:
+    """The Table 3 scenario of a cell (None: the 1D plate of Table 2)."""
+    return None if (obstacle, motion) == ("plate", "1d") else f"{obstacle}_{motion}"
+
+
+def method_dir(method: str = "adaptive_ppo", scenario: str | None = None) -> Path:
+    """Where a method's shipped policies and their manifest live (``scenario``: a Table 3 cell's, adaptive PPO)."""
+    from twincell.errors import ConfigError, UnknownNameError
+
     if method not in METHODS:
-        from twincell.errors import UnknownNameError
-
         raise UnknownNameError("method", method, tuple(METHODS))
+    if scenario is not None:
+        if scenario not in SCENARIOS:
+            raise UnknownNameError("scenario", scenario, tuple(SCENARIOS))
+        if method != "adaptive_ppo":
+            raise ConfigError(f"Table 3's scenarios train adaptive PPO only, not {method}")
+        return POLICY_DIR / "scenarios" / scenario
     return POLICY_DIR if method == "adaptive_ppo" else BASELINES / method
 
 
-def read_manifest(method: str = "adaptive_ppo") -> dict:
-    path = MANIFEST if method == "adaptive_ppo" else method_dir(method) / "manifest.json"
+def read_manifest(method: str = "adaptive_ppo", scenario: str | None = None) -> dict:
+    path = (MANIFEST if method == "adaptive_ppo" and scenario is None
+            else method_dir(method, scenario) / "manifest.json")
     if not path.is_file():
         return {"policies": {}}
     return json.loads(path.read_text())

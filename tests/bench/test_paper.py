@@ -27,7 +27,7 @@ def paper(tmp_path, monkeypatch):
 def test_an_entry_is_cached_by_its_inputs_and_a_changed_input_makes_it_stale(paper, monkeypatch):
     knob, calls = {"budget": 1000}, []
 
-    def compute(inputs):
+    def compute(inputs, train=False):
         calls.append(dict(inputs))
         return {"value": inputs["budget"] * 2}
 
@@ -52,14 +52,20 @@ def test_an_entry_is_cached_by_its_inputs_and_a_changed_input_makes_it_stale(pap
 
 
 def test_table2_reads_every_shipped_manifest_and_marks_where_the_paper_is_beaten(paper, tmp_path):
-    result = paper._table2_compute(paper._table2_inputs())
+    table2 = paper.ENTRIES["table2"]
+    result = table2.compute(table2.inputs())
     adaptive = result["rows"]["adaptive_ppo"]
     assert set(adaptive) == set(paper.TASKS) and all(c["episodes"] == 200 for c in adaptive.values())
-    text = paper._table2_render(result, tmp_path)
+    text = table2.render(result, tmp_path)
     assert text.count("| Adaptive PPO |") == 1 and "not trained" in text  # the Improved rows are not trained yet
     beats = sum(c["success_rate"] >= paper.PAPER_TABLE2["adaptive_ppo"][t][0] for t, c in adaptive.items())
     assert text.split("| Adaptive PPO |")[1].split("\n")[0].count("**") == 2 * beats
     assert "python -m learn.ship" in text
+    plan = paper.ship_command("ppo", None, "pick_place")
+    assert plan[1:] == ["-m", "learn.ship", "--method", "ppo", "--tasks", "pick_place", "--kinematic-steps", "5000000",
+                        "--twin-steps", "0"]
+    assert paper.ship_command("adaptive_ppo", "plate_2d", "cube_push")[5:11] == ["--tasks", "cube_push", "--obstacle",
+                                                                                "plate", "--motion", "2d"]
 
 
 def test_the_convergence_step_is_where_the_curve_settles_at_its_final_level(paper):

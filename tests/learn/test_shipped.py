@@ -57,3 +57,20 @@ def test_every_shipped_baseline_matches_its_manifest_and_was_trained_as_its_meth
         assert "twincell train" in entry["commands"][0] and "learn.ship --method " + method in entry["command"]
         assert (method_dir(method) / f"{task}_learning_curve.csv").is_file()
         assert entry["evaluation"]["episodes"] == 200
+
+
+def test_table_3_scenarios_ship_beside_the_1d_policies_and_bad_names_are_refused():
+    from learn.shipped import POLICY_DIR as root
+    from learn.shipped import method_dir, scenario_name
+    from twincell.errors import ConfigError, UnknownNameError
+
+    assert scenario_name("plate", "1d") is None and scenario_name("bar", "1d") == "bar_1d"
+    assert method_dir("adaptive_ppo", "plate_2d") == root / "scenarios" / "plate_2d"
+    assert method_dir("adaptive_ppo") == root and method_dir("ppo") == root / "baselines" / "ppo"
+    with pytest.raises(ConfigError, match="adaptive PPO only"):
+        method_dir("sac", "bar_1d")
+    with pytest.raises(UnknownNameError):
+        method_dir("adaptive_ppo", "bar_2d")
+    with pytest.raises(UnknownNameError):
+        method_dir("ddpg")
+    assert read_manifest("adaptive_ppo", "plate_3d")["policies"] == {} or (root / "scenarios" / "plate_3d").is_dir()
