@@ -120,6 +120,7 @@ PLAN = {  # (method, scenario) -> task (or "default") -> learn.ship arguments
                     "pick_place": ["--kinematic-steps", "5000000", "--twin-steps", "0"]},
     ("adaptive_sac", None): {"default": ["--kinematic-steps", "1000000", "--twin-steps", "0"]},
     ("sac", None): {"default": ["--kinematic-steps", "1000000", "--twin-steps", "0"]},
+    ("improved_sac", None): {"default": ["--kinematic-steps", "1000000", "--twin-steps", "0"]},
     **{("adaptive_ppo", scenario): _ADAPTIVE for scenario in TABLE3_NAMES},
 }
 

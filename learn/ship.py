@@ -106,8 +106,8 @@ def ship_run(task: str, method: str, run: Path, episodes: int, scenario: str | N
     summary = json.loads(summary_path.read_text())
     if summary["task"] != task:
         raise SystemExit(f"ship: {run} trained {summary['task']}, not {task}")
-    expected = {"ppo": ("ppo", "pure"), "adaptive_ppo": ("ppo", "adaptive"), "sac": ("sac", "pure"),
-                "adaptive_sac": ("sac", "adaptive")}[method]
+    flags = METHODS[method]
+    expected = (flags[flags.index("--algo") + 1] if "--algo" in flags else "ppo", "pure" if "pure" in flags else "adaptive")
     if (summary["algo"], summary["mode"]) != expected:
         raise SystemExit(f"ship: {run} trained {summary['algo']} in mode {summary['mode']}, but --method {method} is "
                          f"{expected[0]} in mode {expected[1]}")

@@ -20,7 +20,7 @@ from twincell.errors import ConfigError, UnknownNameError
 
 __all__ = ["TrainConfig", "train", "PPO_PAPER"]
 
-ALGOS = ("ppo", "sac")
+ALGOS = ("ppo", "sac", "sac-per")  # sac-per: SAC with prioritized replay (learn.prioritized, "Improved SAC")
 BACKENDS = ("kinematic", "twin")
 PPO_PAPER = {"batch_size": 512, "buffer_size": 10_240, "learning_rate": 3e-4, "gamma": 0.95}
 
@@ -208,10 +208,13 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, command: 
                     gamma=PPO_PAPER["gamma"], ent_coef=config.ent_coef or 0.0, seed=config.seed, device="cpu",
                     policy_kwargs={**policy_kwargs, "log_std_init": -1.0})
     else:
-        model = SAC("MlpPolicy", vec, learning_rate=config.learning_rate or 3e-4, buffer_size=300_000, batch_size=256,
-                    gamma=0.95, learning_starts=2_000, train_freq=1, gradient_steps=1,
-                    ent_coef="auto" if config.ent_coef is None else config.ent_coef, seed=config.seed, device="cpu",
-                    policy_kwargs=policy_kwargs)
+        from learn.prioritized import PrioritizedSAC
+
+        model = (SAC if config.algo == "sac" else PrioritizedSAC)(
+            "MlpPolicy", vec, learning_rate=config.learning_rate or 3e-4, buffer_size=300_000, batch_size=256,
+            gamma=0.95, learning_starts=2_000, train_freq=1, gradient_steps=1,
+            ent_coef="auto" if config.ent_coef is None else config.ent_coef, seed=config.seed, device="cpu",
+            policy_kwargs=policy_kwargs)
     if config.init is not None:
         if config.algo != "ppo":
             raise ConfigError("--init seeds PPO only")

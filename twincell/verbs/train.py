@@ -34,7 +34,8 @@ def env_config(args: argparse.Namespace):
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("train", help=HELP)
     add_task_option(p)
-    p.add_argument("--algo", choices=("ppo", "sac"), default="ppo")
+    p.add_argument("--algo", choices=("ppo", "sac", "sac-per"), default="ppo",
+                   help="ppo (the paper's settings), sac, or sac-per: SAC with prioritized replay (Improved SAC)")
     p.add_argument("--steps", type=int, default=1_000_000, help="budget in cell steps (geometry steps count)")
     p.add_argument("--backend", choices=("kinematic", "twin"), default="kinematic",
                    help="kinematic: the vectorised state-based cell (fast); twin: the SAPIEN cell, one process per env")
