@@ -381,6 +381,170 @@ _curves("fig9", "Fig. 9: learning curves with the convergence step", TABLE2_ROWS
 _curves("fig13", "Fig. 13: learning curves of the scenarios", TABLE3_ROWS, TABLE3_NAMES, "fig13.png", "Fig. 13")
 
 
+# -- grids of trainings: Fig. 11 (the reward factor) and the training seeds -----------------------------------------
+# Each cell is `twincell train` then `twincell eval` in a run folder of its own; its result (the evaluation and the
+# training's summary) is cached in docs/paper/cells/HASH.json by the hash of its two commands, so an interrupted
+# grid resumes where it stopped and a rerun trains only the cells whose commands changed.
+CELLS = "cells"
+RUNS = ROOT / "runs" / "paper"
+
+
+def _cell_hash(stages: list[list[str]], evaluate: list[str]) -> str:
+    return hashlib.sha256(json.dumps([stages, evaluate]).encode()).hexdigest()[:16]
+
+
+def train_eval_cell(stages: list[list[str]], evaluate: list[str]) -> dict:
+    """One cell: each ``twincell train ARGS`` stage in a run folder of its own (a later stage continues from the one
+    before, ``--init``), then ``twincell eval ARGS --policy`` of the last (all with --json)."""
+    key = _cell_hash(stages, evaluate)
+    path = CACHE / CELLS / f"{key}.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    twincell = [sys.executable, "-m", "twincell.cli"]
+
+    def call(args: list[str]) -> dict:
+        print(f"paper: twincell {' '.join(args)}", file=sys.stderr)
+        done = subprocess.run(twincell + args + ["--json"], cwd=ROOT, capture_output=True, text=True)
+        if done.returncode:
+            raise SystemExit(f"paper: `twincell {' '.join(args)}` failed:\n{done.stderr[-2000:]}")
+        return json.loads(done.stdout.strip().splitlines()[-1])
+
+    commands, summaries, policy = [], [], None
+    for k, stage in enumerate(stages):
+        run = RUNS / key / f"stage{k}"
+        args = stage + (["--init", str(policy)] if policy else []) + ["-o", str(run)]
+        summaries.append(call(args))
+        commands.append(" ".join(["twincell", *args]))
+        policy = run / "policy.policy"
+    evaluation = call(evaluate + ["--policy", str(policy)])
+    record = {"train": commands, "eval": " ".join(["twincell", *evaluate]),
+              "cell_steps": sum(s["cell_steps"] for s in summaries),
+              "wall_clock_s": round(sum(s["wall_clock_s"] for s in summaries), 1),
+              "evaluation": {k: evaluation[k] for k in ("episodes", "success_rate", "success_se", "collision_rate",
+                                                        "overtime_rate", "mean_steps", "steps_se")}}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(record, indent=1) + "\n")
+    return record
+
+
+def _method_flags(method: str) -> list[str]:
+    return [*METHODS[method], "--task-zone", "0", *(["--shards", "2"] if "--algo" not in METHODS[method] else [])]
+
+
+# Fig. 11: pick_place success against the reward factor α for each method this project trains. The grid and the
+# budgets are chosen so that the figure fits in a few hours of the 2-core machine: 4 values of α over the paper's
+# [0.5, 1.2]; each method's Table 2 budget in the kinematic cell, capped at 1M steps; 100 twin episodes a cell.
+FIG11_ALPHAS = (0.5, 0.8, 1.0, 1.2)
+FIG11_EPISODES = 100
+FIG11_STEPS = {"adaptive_ppo": 300_000, "ppo": 1_000_000, "adaptive_sac": 1_000_000, "sac": 1_000_000,
+               "improved_sac": 1_000_000}
+PAPER_FIG11 = {"adaptive_ppo": (0.895, 0.945), "ppo": (0.525, 0.725), "adaptive_sac": (0.795, 0.875),
+               "sac": (0.415, 0.60)}  # the ranges the paper reports over α
+
+
+def _fig11_cells() -> dict[str, tuple[list[str], list[str]]]:
+    cells = {}
+    for method, steps in FIG11_STEPS.items():
+        mode = ["--mode", "pure"] if "pure" in METHODS[method] else []
+        for alpha in FIG11_ALPHAS:
+            cells[f"{method}@{alpha}"] = (
+                [["train", "--task", "pick_place", *_method_flags(method), "--steps", str(steps), "--seed", "0",
+                  "--reward-factor", str(alpha)]],
+                ["eval", "--task", "pick_place", *mode, "--episodes", str(FIG11_EPISODES)])
+    return cells
+
+
+def _grid_inputs(cells: dict) -> dict:
+    return {"cells": {k: _cell_hash(*v) for k, v in cells.items()}}
+
+
+def _grid_compute(cells: dict) -> dict:
+    return {"cells": {k: train_eval_cell(*v) for k, v in cells.items()}}
+
+
+def _fig11_render(result: dict, out: Path) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    lines = ["| method | " + " | ".join(f"α = {a}" for a in FIG11_ALPHAS) + " | paper's range |",
+             "|---|" + "---|" * (len(FIG11_ALPHAS) + 1)]
+    for method in FIG11_STEPS:
+        values = [result["cells"].get(f"{method}@{a}", {}).get("evaluation", {}).get("success_rate")
+                  for a in FIG11_ALPHAS]
+        ax.plot(FIG11_ALPHAS, values, marker="o", label=METHOD_NAMES[method].split(" (")[0])
+        paper = PAPER_FIG11.get(method)
+        lines.append(f"| {METHOD_NAMES[method]} | " + " | ".join(_pct(v) for v in values) +
+                     f" | {f'{paper[0]:.1%}–{paper[1]:.1%}' if paper else '–'} |")
+    ax.set_xlabel("reward factor α")
+    ax.set_ylabel("pick_place success")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    png = out / "fig11.png"
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    budgets = ", ".join(f"{METHOD_NAMES[m].split(' (')[0]} {n:,}" for m, n in FIG11_STEPS.items())
+    return "\n".join([f"![Fig. 11]({_relative(png)})", "",
+                      f"pick_place, {FIG11_EPISODES} twin episodes a cell, trained in the kinematic cell only, seed 0; "
+                      f"budgets (cell steps): {budgets}. The paper trained 5M steps a cell.", "", *lines])
+
+
+ENTRIES["fig11"] = Entry("fig11", "Fig. 11: pick_place success across the reward factor α",
+                         lambda: _grid_inputs(_fig11_cells()), lambda inputs, train=False: _grid_compute(_fig11_cells()),
+                         _fig11_render)
+
+
+# Seeds: adaptive PPO retrained by each task's manifest command with 4 more training seeds (the shipped one is seed 0),
+# each evaluated on the same 200 episodes as the shipped policy.
+SEEDS = (1, 2, 3, 4)
+
+
+def _seed_cells() -> dict[str, tuple[list[str], list[str]]]:
+    cells = {}
+    for task in TASKS:
+        for seed in SEEDS:
+            # the manifest's recipe with another seed: pick_place's twin fine-tune too
+            stages = [["train", "--task", task, "--backend", "kinematic", "--steps", "300000", "--seed", str(seed),
+                       "--task-zone", "0"]]
+            if task == "pick_place":
+                stages.append(["train", "--task", task, "--backend", "twin", "--steps", "200000", "--seed", str(seed),
+                               "--task-zone", "0"])
+            cells[f"{task}@{seed}"] = (stages, ["eval", "--task", task, "--episodes", "200"])
+    return cells
+
+
+def _seeds_render(result: dict, out: Path) -> str:
+    shipped = _manifest("adaptive_ppo")
+    lines = ["Adaptive PPO trained by each task's manifest recipe (300k cell steps in the kinematic cell; pick_place "
+             "then 200k in the twin) with another training seed, each evaluated on the same 200 twin episodes as the "
+             "shipped policy, which is the seed-0 draw.", "",
+             "| task | shipped (seed 0) | " + " | ".join(f"seed {k}" for k in SEEDS) + " | mean | min | max | paper |",
+             "|---|---|" + "---|" * (len(SEEDS) + 4)]
+    short = []
+    for task in TASKS:
+        values = [result["cells"].get(f"{task}@{k}", {}).get("evaluation", {}).get("success_rate") for k in SEEDS]
+        ours = shipped.get(task, {}).get("evaluation", {}).get("success_rate")
+        draws = [v for v in [ours, *values] if v is not None]
+        mean = sum(draws) / len(draws) if draws else None
+        paper = PAPER_TABLE2["adaptive_ppo"][task][0]
+        if mean is not None and mean < paper:
+            short.append(f"{task} (mean {mean:.1%}, paper {paper:.1%})")
+        lines.append(f"| {task} | {_pct(ours)} | " + " | ".join(_pct(v) for v in values) +
+                     f" | {_pct(mean)} | {_pct(min(draws) if draws else None)} | {_pct(max(draws) if draws else None)} "
+                     f"| {paper:.1%} |")
+    lines += ["", "Where the mean over seeds falls short of the paper: " + (", ".join(short) if short else "nowhere") + "."]
+    return "\n".join(lines)
+
+
+ENTRIES["seeds"] = Entry("seeds", "Seed variance: adaptive PPO over 5 training seeds",
+                         lambda: _grid_inputs(_seed_cells()), lambda inputs, train=False: _grid_compute(_seed_cells()),
+                         _seeds_render)
+
+
 # -- Table 4: closed loop with perception in the loop ---------------------------------------------------------------
 def _table4_inputs() -> dict:
     return {"manifest": _sha(_manifest_path("adaptive_ppo")), "episodes": 30, "motions": ["1d", "2d"], "seed": 0,
@@ -496,8 +660,7 @@ def write_page() -> Path:
     lines = ["# The paper's evaluation, regenerated", "",
              "Written by `python bench/paper.py` (do not edit: edit the entries in `bench/paper.py`). Each section "
              "states the revision and date its numbers were computed at, and whether its inputs have changed since.",
-             "", "Not here yet (issue 21): the Improved SAC and Improved PPO rows, Fig. 11 (the reward factor α), adaptive "
-             "PPO over 5 training seeds.", ""]
+             "", "Not here yet (issue 21): the Improved PPO row (waypoints reached by IK, after Luijckers et al. [26]).", ""]
     for e in ENTRIES.values():
         record = cached(e.name)
         lines += [f"## {e.title}", ""]

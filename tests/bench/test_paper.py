@@ -73,3 +73,22 @@ def test_the_convergence_step_is_where_the_curve_settles_at_its_final_level(pape
     assert paper.convergence_step(steps, [0, 0.2, 0.5, 0.9, 0.97, 1, 1, 1, 1, 1]) == 5
     assert paper.convergence_step(steps, [0, 0.96, 0.5, 1, 1, 1, 1, 1, 1, 1]) == 4  # a dip after a peak counts
     assert paper.convergence_step([], []) is None
+
+
+def test_a_training_cell_runs_its_stages_in_order_and_is_cached_by_its_commands(paper, tmp_path, monkeypatch):
+    """A two-stage cell (the second continues from the first, as pick_place's twin fine-tune does), evaluated; run
+    again it comes from its cache without starting anything."""
+    monkeypatch.setattr(paper, "RUNS", tmp_path / "runs")
+    stage = ["train", "--task", "button_press", "--steps", "2048", "--n-envs", "16", "--seed", "3"]
+    evaluate = ["eval", "--task", "button_press", "--episodes", "2", "--workers", "1"]
+    record = paper.train_eval_cell([stage, stage], evaluate)
+    assert len(record["train"]) == 2 and "--init" in record["train"][1] and "stage0/policy.policy" in record["train"][1]
+    assert record["cell_steps"] >= 2 * 2048 and record["evaluation"]["episodes"] == 2
+    import subprocess
+
+    monkeypatch.setattr(subprocess, "run", lambda *a, **k: pytest.fail("a cached cell started a process"))
+    assert paper.train_eval_cell([stage, stage], evaluate) == record
+    assert paper._cell_hash([stage], evaluate) != paper._cell_hash([stage, stage], evaluate)
+    cells = paper._seed_cells()
+    assert len(cells) == 5 * len(paper.SEEDS) and len(cells["pick_place@1"][0]) == 2 and len(cells["cube_push@4"][0]) == 1
+    assert all(c[1][-1] == "200" for c in cells.values())
