@@ -31,6 +31,7 @@ from typing import Callable
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from learn.ship import eval_flags  # noqa: E402
 from learn.shipped import METHODS, method_dir  # noqa: E402
 from twincell.spec import TASK_NAMES  # noqa: E402
 
@@ -121,6 +122,7 @@ PLAN = {  # (method, scenario) -> task (or "default") -> learn.ship arguments
     ("adaptive_sac", None): {"default": ["--kinematic-steps", "1000000", "--twin-steps", "0"]},
     ("sac", None): {"default": ["--kinematic-steps", "1000000", "--twin-steps", "0"]},
     ("improved_sac", None): {"default": ["--kinematic-steps", "1000000", "--twin-steps", "0"]},
+    ("improved_ppo", None): {"default": ["--kinematic-steps", "2000000", "--twin-steps", "0"]},
     **{("adaptive_ppo", scenario): _ADAPTIVE for scenario in TABLE3_NAMES},
 }
 
@@ -437,7 +439,7 @@ def _method_flags(method: str) -> list[str]:
 FIG11_ALPHAS = (0.5, 0.8, 1.0, 1.2)
 FIG11_EPISODES = 100
 FIG11_STEPS = {"adaptive_ppo": 300_000, "ppo": 1_000_000, "adaptive_sac": 1_000_000, "sac": 1_000_000,
-               "improved_sac": 1_000_000}
+               "improved_sac": 1_000_000, "improved_ppo": 1_000_000}
 PAPER_FIG11 = {"adaptive_ppo": (0.895, 0.945), "ppo": (0.525, 0.725), "adaptive_sac": (0.795, 0.875),
                "sac": (0.415, 0.60)}  # the ranges the paper reports over α
 
@@ -445,7 +447,7 @@ PAPER_FIG11 = {"adaptive_ppo": (0.895, 0.945), "ppo": (0.525, 0.725), "adaptive_
 def _fig11_cells() -> dict[str, tuple[list[str], list[str]]]:
     cells = {}
     for method, steps in FIG11_STEPS.items():
-        mode = ["--mode", "pure"] if "pure" in METHODS[method] else []
+        mode = eval_flags(method)
         for alpha in FIG11_ALPHAS:
             cells[f"{method}@{alpha}"] = (
                 [["train", "--task", "pick_place", *_method_flags(method), "--steps", str(steps), "--seed", "0",
@@ -660,7 +662,7 @@ def write_page() -> Path:
     lines = ["# The paper's evaluation, regenerated", "",
              "Written by `python bench/paper.py` (do not edit: edit the entries in `bench/paper.py`). Each section "
              "states the revision and date its numbers were computed at, and whether its inputs have changed since.",
-             "", "Not here yet (issue 21): the Improved PPO row (waypoints reached by IK, after Luijckers et al. [26]).", ""]
+             ""]
     for e in ENTRIES.values():
         record = cached(e.name)
         lines += [f"## {e.title}", ""]

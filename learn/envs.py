@@ -19,7 +19,7 @@ import numpy as np
 from learn.registration import ENV_IDS, register_envs
 from learn.reward import RewardConfig, reward_terms
 from planning.adaptive import Mode
-from planning.control import ACT_DIM, OBS_DIM, observation
+from planning.control import ACT_DIM, OBS_DIM, WAYPOINT_REACH, WAYPOINT_STEPS, observation, rl_goal, toward_batch
 from planning.planner import AdaptivePlanner
 from planning.stages import step_events
 from planning.zu3 import CONTROL_HZ
@@ -27,9 +27,12 @@ from twin.cell import Cell, CellConfig, CellState
 from twincell.errors import ConfigError, UnknownNameError, check_keys
 from twincell.spec import CellSpec, PlannerParams
 
-__all__ = ["EnvConfig", "TwinCellEnv", "ENV_IDS", "ENV_MODES", "register_envs", "TRAIN_SEED_LIMIT"]
+__all__ = ["EnvConfig", "TwinCellEnv", "ENV_IDS", "ENV_MODES", "ACTIONS", "register_envs", "TRAIN_SEED_LIMIT"]
 
 ENV_MODES = ("adaptive", "pure")  # a geometry-only planner leaves the policy nothing to learn
+# The policy's action: a step of Eq. 6 (the paper's), or a waypoint the straight-line planner reaches in a few cell
+# steps (Luijckers et al. [26], the paper's "Improved PPO"; ``planning.control.WAYPOINT_REACH``).
+ACTIONS = ("step", "waypoint")
 # Training episodes draw their cell seeds below this bound; evaluation seeds start at it, so the two never overlap.
 TRAIN_SEED_LIMIT = 2**30
 _FLAT_CELL = ("task", "obstacle", "motion", "distance_noise", "max_steps")
@@ -44,10 +47,13 @@ class EnvConfig:
     spec: CellSpec = field(default_factory=CellSpec)
     planner: PlannerParams = field(default_factory=PlannerParams)
     reward: RewardConfig = field(default_factory=RewardConfig)
+    action: str = "step"
 
     def __post_init__(self) -> None:
         if self.planner.mode not in ENV_MODES:
             raise UnknownNameError("environment mode", self.planner.mode, ENV_MODES)
+        if self.action not in ACTIONS:
+            raise UnknownNameError("action", self.action, ACTIONS)
 
     @property
     def task(self) -> str:
@@ -56,7 +62,7 @@ class EnvConfig:
     @classmethod
     def from_dict(cls, data: dict) -> "EnvConfig":
         """From ``to_dict``'s form. Strict: an unknown key is an error; so is one in ``reward``."""
-        known = {*_FLAT_CELL, *_FLAT_PLANNER, "reward"}
+        known = {*_FLAT_CELL, *_FLAT_PLANNER, "reward", "action"}
         unknown = sorted(set(data) - known)
         if unknown:
             raise ConfigError(f"unknown env config keys {unknown}; valid keys: {sorted(known)}")
@@ -66,7 +72,7 @@ class EnvConfig:
         if "d_f" in reward:
             planner["d_f"] = reward.pop("d_f")
         return cls(spec=CellSpec(**{k: data[k] for k in _FLAT_CELL if k in data}), planner=PlannerParams(**planner),
-                   reward=RewardConfig(**reward))
+                   reward=RewardConfig(**reward), action=data.get("action", "step"))
 
     def to_dict(self) -> dict:
         """The flat form policy files, manifests and evaluation workers carry (D_F with the reward's
@@ -77,6 +83,8 @@ class EnvConfig:
         reward = {f.name: getattr(self.reward, f.name) for f in fields(RewardConfig)}
         out["reward"] = {**{k: reward[k] for k in ("lambda1", "lambda2", "lambda3", "lambda4")}, "d_f": p.d_f,
                          "alpha": reward["alpha"]}
+        if self.action != "step":  # only where it is not the paper's: every earlier policy's header stays as it was
+            out["action"] = self.action
         return out
 
     def replace(self, **changes) -> "EnvConfig":
@@ -133,6 +141,22 @@ class TwinCellEnv(gym.Env):
         truncated = state.step >= self.config.spec.max_steps and not terminated
         return r, terminated, truncated
 
+    def _to_waypoint(self, action) -> tuple[float, bool, bool]:
+        """The action as a waypoint (``WAYPOINT_REACH``), reached in straight-line steps of D_S: at least one cell step,
+        at most ``WAYPOINT_STEPS``."""
+        waypoint, gripper_open = rl_goal(self._state, action, WAYPOINT_REACH, self._planner.grasp_task,
+                                         floor=self.config.planner.mode != "pure")
+        total, terminated, truncated = 0.0, False, False
+        for k in range(WAYPOINT_STEPS):
+            goal, there = toward_batch(self._state.tcp_pose[None], waypoint[None], self.config.planner.d_s)
+            if k and there[0]:
+                break
+            r, terminated, truncated = self._cell_step(goal[0], gripper_open)
+            total += r
+            if terminated or truncated:
+                break
+        return total, terminated, truncated
+
     def _mode(self) -> Mode:
         return self._planner.mode(self._state, self._switch)
 
@@ -168,8 +192,11 @@ class TwinCellEnv(gym.Env):
         if self._state is None:
             raise ConfigError("call reset() before step()")
         before = self._cell_steps
-        goal, gripper_open = self._planner.policy_goal(self._state, action)
-        reward, terminated, truncated = self._cell_step(goal, gripper_open)
+        if self.config.action == "waypoint":
+            reward, terminated, truncated = self._to_waypoint(action)
+        else:
+            goal, gripper_open = self._planner.policy_goal(self._state, action)
+            reward, terminated, truncated = self._cell_step(goal, gripper_open)
         if not (terminated or truncated):
             r, terminated, truncated = self._geometry_until_rl()
             reward += r

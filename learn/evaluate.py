@@ -14,6 +14,7 @@ from tqdm import tqdm
 
 from learn.envs import TRAIN_SEED_LIMIT, EnvConfig, TwinCellEnv
 from learn.episodes import EpisodeOutcome, summarize
+from twincell.errors import ConfigError
 
 __all__ = ["eval_seeds", "run_policy_episode", "evaluate"]
 
@@ -84,6 +85,9 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
     from planning.control import GeometryController, observation_batch, rl_goal_batch
     from planning.stages import Stage
 
+    if config.action != "step":
+        raise ConfigError(f"the kinematic evaluation runs step actions only, not {config.action!r}: evaluate a waypoint "
+                          "policy in the twin (`twincell eval`)")
     policy = load_policy(policy_path, config.task)
     seeds = np.array(eval_seeds(seed, episodes))
     spec, p = config.spec, config.planner

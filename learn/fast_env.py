@@ -16,7 +16,8 @@ from learn.envs import TRAIN_SEED_LIMIT, EnvConfig
 from learn.kinematic_cell import BatchState, KinematicCell
 from learn.reward import reward_terms
 from planning.adaptive import DroHistory, drives_geometry, switch_distance
-from planning.control import ACT_DIM, OBS_DIM, GeometryController, observation_batch, rl_goal_batch
+from planning.control import (ACT_DIM, OBS_DIM, WAYPOINT_REACH, WAYPOINT_STEPS, GeometryController, observation_batch,
+                              rl_goal_batch, toward_batch)
 from planning.stages import Stage, step_events
 from twincell.errors import ConfigError
 
@@ -97,6 +98,19 @@ class FastVecEnv(_WholeVecEnv):
                     state.tcp_pose[i], state.grasp_pose[i], state.goal_position[i], state.stage[i])
             state = self._advance(geo, goal, grip, state, reward)
 
+    def _to_waypoint(self, before: BatchState, holding: np.ndarray, floor: bool, reward: np.ndarray) -> BatchState:
+        """``TwinCellEnv._to_waypoint`` for every cell: at least one cell step each, at most ``WAYPOINT_STEPS``."""
+        waypoint, grip = rl_goal_batch(before.tcp_pose, self._actions, WAYPOINT_REACH, holding, before.d_gt, floor=floor)
+        state, active = before, np.ones(self.num_envs, bool)
+        for k in range(WAYPOINT_STEPS):
+            goal, there = toward_batch(state.tcp_pose, waypoint, self.config.planner.d_s)
+            if k:
+                active &= ~there & ~self._finished(state)
+            if not active.any():
+                break
+            state = self._advance(active, goal, grip, state, reward)
+        return state
+
     def _start(self, rows: np.ndarray) -> BatchState:
         """New episodes in ``rows``, rolled by the geometry planner to the policy's first decision;
         episodes that end before the policy is ever asked are replaced (nothing to learn from them)."""
@@ -135,10 +149,13 @@ class FastVecEnv(_WholeVecEnv):
         reward = np.zeros(self.num_envs)
         steps_before = self.cell_steps.copy()
         everyone = np.ones(self.num_envs, bool)
-        goal, grip = rl_goal_batch(before.tcp_pose, self._actions, self.config.planner.d_s,
-                                   self.cell.grasp_task & (before.stage == Stage.EXECUTING), before.d_gt,
-                                   floor=self.config.planner.mode != "pure")
-        state = self._advance(everyone, goal, grip, before, reward)
+        holding, floor = self.cell.grasp_task & (before.stage == Stage.EXECUTING), self.config.planner.mode != "pure"
+        if self.config.action == "waypoint":
+            state = self._to_waypoint(before, holding, floor, reward)
+        else:
+            goal, grip = rl_goal_batch(before.tcp_pose, self._actions, self.config.planner.d_s, holding, before.d_gt,
+                                       floor=floor)
+            state = self._advance(everyone, goal, grip, before, reward)
         state = self._geometry(everyone, state, reward)
         self.returns += reward
         done = self._finished(state)

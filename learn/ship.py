@@ -38,6 +38,14 @@ def _run(cmd: list[str]) -> dict:
     return out
 
 
+def eval_flags(method: str) -> list[str]:
+    """The ``twincell eval`` flags that run a method's policy as it was trained: its flags but the algorithm."""
+    flags = list(METHODS[method])
+    if "--algo" in flags:
+        del flags[flags.index("--algo"):flags.index("--algo") + 2]
+    return flags
+
+
 def _package(task: str, method: str, stages: list[dict], commands: list[str], command: str, final: Path,
              episodes: int, twin_stage: bool, cell: list[str] = ()) -> dict:
     """Copy a trained policy (and its learning curve) into the method's folder, evaluate it in the twin (in the
@@ -49,7 +57,7 @@ def _package(task: str, method: str, stages: list[dict], commands: list[str], co
     curve = final.parent / "learning_curve.csv"
     if (method != "adaptive_ppo" or cell) and curve.is_file():
         shutil.copyfile(curve, folder / f"{task}_learning_curve.csv")
-    mode = ["--mode", "pure"] if "pure" in METHODS[method] else []
+    mode = eval_flags(method)
     evaluation = _run([sys.executable, "-m", "twincell.cli", "eval", "--task", task, "--policy", str(shipped),
                        "--episodes", str(episodes), *mode, *cell, "--json"])
     evaluation.pop("_wall")
@@ -108,9 +116,11 @@ def ship_run(task: str, method: str, run: Path, episodes: int, scenario: str | N
         raise SystemExit(f"ship: {run} trained {summary['task']}, not {task}")
     flags = METHODS[method]
     expected = (flags[flags.index("--algo") + 1] if "--algo" in flags else "ppo", "pure" if "pure" in flags else "adaptive")
-    if (summary["algo"], summary["mode"]) != expected:
-        raise SystemExit(f"ship: {run} trained {summary['algo']} in mode {summary['mode']}, but --method {method} is "
-                         f"{expected[0]} in mode {expected[1]}")
+    action = flags[flags.index("--action") + 1] if "--action" in flags else "step"
+    trained = (summary["algo"], summary["mode"], summary["env"].get("action", "step"))
+    if trained != (*expected, action):
+        raise SystemExit(f"ship: {run} trained {trained[0]} in mode {trained[1]} with {trained[2]} actions, but --method "
+                         f"{method} is {expected[0]} in mode {expected[1]} with {action} actions")
     cell = _cell(summary["env"]["obstacle"], summary["env"]["motion"])
     if _scenario(cell) != scenario:
         raise SystemExit(f"ship: {run} trained on {summary['env']['obstacle']} {summary['env']['motion']}: pass the "
@@ -162,7 +172,7 @@ def main() -> None:
     for task in tasks:
         if args.eval_only:
             entry = manifest["policies"][task]
-            mode = ["--mode", "pure"] if "pure" in METHODS[args.method] else []
+            mode = eval_flags(args.method)
             evaluation = _run([sys.executable, "-m", "twincell.cli", "eval", "--task", task, "--policy",
                                str(method_dir(args.method, scenario) / entry["file"]), "--episodes",
                                str(args.episodes), *mode, *cell, "--json"])

@@ -16,7 +16,8 @@ MANIFEST = POLICY_DIR / "manifest.json"
 # The methods of the paper's Table 2 this project trains: the paper's own (adaptive PPO, shipped in POLICY_DIR) and
 # its baselines (each in POLICY_DIR/baselines/METHOD), as ``twincell train`` flags.
 METHODS = {"adaptive_ppo": [], "ppo": ["--mode", "pure"], "adaptive_sac": ["--algo", "sac"],
-           "sac": ["--algo", "sac", "--mode", "pure"], "improved_sac": ["--algo", "sac-per", "--mode", "pure"]}
+           "sac": ["--algo", "sac", "--mode", "pure"], "improved_sac": ["--algo", "sac-per", "--mode", "pure"],
+           "improved_ppo": ["--mode", "pure", "--action", "waypoint"]}
 BASELINES = POLICY_DIR / "baselines"
 # The paper's Table 3 cells: adaptive PPO trained and evaluated on another obstacle or motion than the 1D plate,
 # shipped in POLICY_DIR/scenarios/OBSTACLE_MOTION.

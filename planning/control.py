@@ -21,7 +21,7 @@ from planning.stages import Stage
 from planning.transforms import apply_delta, down_pose, matrix_to_rotvec, with_proper_rotation
 
 __all__ = ["CellView", "View", "OBS_DIM", "ACT_DIM", "WORKSPACE_LOW", "WORKSPACE_HIGH", "observation", "observation_batch", "rl_goal",
-           "rl_goal_batch", "GeometryController", "JointMotion", "limit_joint_step", "scale_joint_step", "max_joint_step",
+           "rl_goal_batch", "toward_batch", "WAYPOINT_REACH", "WAYPOINT_STEPS", "GeometryController", "JointMotion", "limit_joint_step", "scale_joint_step", "max_joint_step",
            "MAX_JOINT_STEP"]
 
 OBS_DIM = 24  # Eq. 5: P_g (6), P_t (6), P_o (6), P_p (3), D_ro, D_gt, D_gp
@@ -124,6 +124,24 @@ def rl_goal_batch(tcp_pose: np.ndarray, action: np.ndarray, d_s: float, holding:
         goal[low, :2, 3] = tcp_pose[low, :2, 3]
         goal[low, :3, :3] = tcp_pose[low, :3, :3]
     return goal, (a[..., 6] > 0.0) & ~np.asarray(holding)
+
+
+# Luijckers et al.'s actions ("Improved PPO"): the policy names a waypoint up to WAYPOINT_REACH from the TCP (metres,
+# and radians about it), and the straight-line planner reaches it in steps of at most D_S, for at most
+# WAYPOINT_STEPS cell steps: one agent step of the semi-MDP.
+WAYPOINT_REACH = 0.1
+WAYPOINT_STEPS = 3
+
+
+def toward_batch(tcp_pose: np.ndarray, waypoint: np.ndarray, d_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The next TCP goal on the straight line from ``tcp_pose`` to ``waypoint`` (N, 4, 4): at most ``d_s`` of travel,
+    the rotation turned by the same share of the way; and whether the TCP is already there (within 1 mm)."""
+    delta = waypoint[..., :3, 3] - tcp_pose[..., :3, 3]
+    dist = np.linalg.norm(delta, axis=-1)
+    turn = matrix_to_rotvec(waypoint[..., :3, :3] @ np.swapaxes(tcp_pose[..., :3, :3], -1, -2))
+    share = np.minimum(1.0, d_s / np.maximum(dist, 1e-12))[..., None]
+    goal = apply_delta(tcp_pose, delta * share, turn * share)
+    return goal, (dist < 1e-3) & (np.linalg.norm(turn, axis=-1) < 1e-3)
 
 
 def rl_goal(state: CellView, action: np.ndarray, d_s: float, grasp_task: bool,

@@ -210,3 +210,36 @@ def test_the_env_config_keeps_the_flat_form_policy_files_carry():
     assert EnvConfig().replace(d_f=0.2, task="cube_push").planner.d_f == 0.2
     with pytest.raises(UnknownNameError, match="environment mode"):
         EnvConfig(planner=PlannerParams(mode="geometry"))
+
+
+def test_a_waypoint_action_is_reached_in_straight_line_steps_in_both_cells():
+    """Improved PPO's action (Luijckers et al.): a waypoint up to 10 cm away, reached in steps of at most D_S by the
+    straight-line planner, 1 to 3 cell steps an agent step, in the kinematic training cell as in the twin."""
+    from learn.envs import EnvConfig, TwinCellEnv
+    from learn.fast_env import FastVecEnv
+    from planning.control import WAYPOINT_STEPS, toward_batch
+    from twincell.errors import UnknownNameError
+    from twincell.spec import CellSpec, PlannerParams
+
+    start = down_pose([0.4, 0.0, 0.2])[None]
+    far = down_pose([0.4, 0.1, 0.2])[None]
+    goal, there = toward_batch(start, far, 0.037)
+    assert goal[0, 1, 3] == pytest.approx(0.037) and not there[0]
+    goal, there = toward_batch(far, far, 0.037)
+    assert np.allclose(goal, far) and there[0]
+    config = EnvConfig(spec=CellSpec(task="button_press"), planner=PlannerParams(mode="pure"), action="waypoint")
+    assert EnvConfig.from_dict(config.to_dict()) == config and "action" not in EnvConfig().to_dict()
+    with pytest.raises(UnknownNameError):
+        EnvConfig(action="teleport")
+    action = np.array([[0.0, 1.0, 0.0, 0, 0, 0, 1.0]] * 4, np.float32)  # 10 cm sideways
+    fast = FastVecEnv(config, num_envs=4, seed=0)
+    fast.reset()
+    _, _, _, infos = fast.step(action)
+    assert all(1 <= i["step_cell_steps"] <= WAYPOINT_STEPS for i in infos)
+    assert max(i["step_cell_steps"] for i in infos) == WAYPOINT_STEPS  # 10 cm at 3.7 cm a step: three steps
+    env = TwinCellEnv(config)
+    env.reset(seed=0)
+    y0 = env._state.tcp_pose[1, 3]
+    _, _, terminated, truncated, info = env.step(action[0])
+    assert info["step_cell_steps"] == WAYPOINT_STEPS or terminated or truncated
+    assert env._state.tcp_pose[1, 3] - y0 > 0.05  # the arm went most of the way along y

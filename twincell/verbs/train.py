@@ -20,6 +20,9 @@ def add_env_options(p: argparse.ArgumentParser) -> None:
     """The environment's options, shared with ``eval``."""
     add_planner_options(p, modes=ENV_MODES)
     p.add_argument("--reward-factor", type=float, default=1.0, help="reward factor α (default 1)")
+    p.add_argument("--action", choices=("step", "waypoint"), default="step",
+                   help="step: the paper's action, a step of at most D_S; waypoint: a waypoint up to 10 cm away that "
+                        "the straight-line planner reaches in up to 3 steps (Luijckers et al., the Improved PPO baseline)")
     add_cell_options(p)
 
 
@@ -28,7 +31,8 @@ def env_config(args: argparse.Namespace):
     from learn.envs import EnvConfig
     from learn.reward import RewardConfig
 
-    return EnvConfig(spec=cell_spec(args), planner=planner_params(args), reward=RewardConfig(alpha=args.reward_factor))
+    return EnvConfig(spec=cell_spec(args), planner=planner_params(args), reward=RewardConfig(alpha=args.reward_factor),
+                     action=args.action)
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
