@@ -38,6 +38,24 @@ def _run(cmd: list[str]) -> dict:
     return out
 
 
+def thin_curve(source: Path, target: Path, rows: int = 400) -> Path:
+    """A learning curve kept to at most ``rows`` evenly spaced rows, its first and last among them (SAC logs a row per
+    vector step: a million steps are 12,000 rows, 800 kB, where a plot needs a few hundred)."""
+    import csv
+
+    with open(source, newline="") as f:
+        reader = csv.DictReader(f)
+        fields, data = reader.fieldnames, list(reader)
+    if len(data) > rows:
+        keep = sorted({round(i * (len(data) - 1) / (rows - 1)) for i in range(rows)})
+        data = [data[i] for i in keep]
+    with open(target, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(data)
+    return target
+
+
 def eval_flags(method: str) -> list[str]:
     """The ``twincell eval`` flags that run a method's policy as it was trained: its flags but the algorithm."""
     flags = list(METHODS[method])
@@ -56,7 +74,7 @@ def _package(task: str, method: str, stages: list[dict], commands: list[str], co
     shutil.copyfile(final, shipped)
     curve = final.parent / "learning_curve.csv"
     if (method != "adaptive_ppo" or cell) and curve.is_file():
-        shutil.copyfile(curve, folder / f"{task}_learning_curve.csv")
+        thin_curve(curve, folder / f"{task}_learning_curve.csv")
     mode = eval_flags(method)
     evaluation = _run([sys.executable, "-m", "twincell.cli", "eval", "--task", task, "--policy", str(shipped),
                        "--episodes", str(episodes), *mode, *cell, "--json"])

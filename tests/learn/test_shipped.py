@@ -74,3 +74,19 @@ def test_table_3_scenarios_ship_beside_the_1d_policies_and_bad_names_are_refused
     with pytest.raises(UnknownNameError):
         method_dir("ddpg")
     assert read_manifest("adaptive_ppo", "plate_3d")["policies"] == {} or (root / "scenarios" / "plate_3d").is_dir()
+
+
+def test_a_shipped_learning_curve_keeps_its_ends_and_at_most_400_rows(tmp_path):
+    import csv
+
+    from learn.ship import thin_curve
+
+    source = tmp_path / "curve.csv"
+    source.write_text("cell_steps,success_rate\n" + "".join(f"{64 * k},{k / 12000}\n" for k in range(12000)))
+    rows = list(csv.DictReader(open(thin_curve(source, tmp_path / "thin.csv"))))
+    assert len(rows) == 400 and rows[0]["cell_steps"] == "0" and rows[-1]["cell_steps"] == str(64 * 11999)
+    steps = [int(r["cell_steps"]) for r in rows]
+    assert steps == sorted(steps) and max(b - a for a, b in zip(steps, steps[1:])) <= 64 * 31
+    short = tmp_path / "short.csv"
+    short.write_text("cell_steps,success_rate\n0,0\n64,1\n")
+    assert len(list(csv.DictReader(open(thin_curve(short, tmp_path / "same.csv"))))) == 2
