@@ -56,6 +56,18 @@ def thin_curve(source: Path, target: Path, rows: int = 400) -> Path:
     return target
 
 
+def _evaluation_of(path: Path, policy: Path, task: str, episodes: int) -> dict:
+    """A run's own evaluation (``twincell eval --task T --policy RUN/policy.policy --episodes N ... --json`` saved
+    to ``path``), taken instead of evaluating again: it must be of this task and size, and newer than the policy."""
+    evaluation = json.loads(path.read_text())
+    if evaluation.get("task") != task or evaluation.get("episodes") != episodes:
+        raise SystemExit(f"ship: {path} evaluates {evaluation.get('task')} over {evaluation.get('episodes')} episodes, "
+                         f"not {task} over {episodes}")
+    if path.stat().st_mtime < policy.stat().st_mtime:
+        raise SystemExit(f"ship: {path} is older than {policy}: evaluate the policy again")
+    return evaluation
+
+
 def eval_flags(method: str) -> list[str]:
     """The ``twincell eval`` flags that run a method's policy as it was trained: its flags but the algorithm."""
     flags = list(METHODS[method])
@@ -65,7 +77,7 @@ def eval_flags(method: str) -> list[str]:
 
 
 def _package(task: str, method: str, stages: list[dict], commands: list[str], command: str, final: Path,
-             episodes: int, twin_stage: bool, cell: list[str] = ()) -> dict:
+             episodes: int, twin_stage: bool, cell: list[str] = (), evaluated: Path | None = None) -> dict:
     """Copy a trained policy (and its learning curve) into the method's folder, evaluate it in the twin (in the
     cell ``cell`` names: ``--obstacle``, ``--motion``), and return its manifest entry."""
     folder = method_dir(method, _scenario(cell))
@@ -76,9 +88,12 @@ def _package(task: str, method: str, stages: list[dict], commands: list[str], co
     if (method != "adaptive_ppo" or cell) and curve.is_file():
         thin_curve(curve, folder / f"{task}_learning_curve.csv")
     mode = eval_flags(method)
-    evaluation = _run([sys.executable, "-m", "twincell.cli", "eval", "--task", task, "--policy", str(shipped),
-                       "--episodes", str(episodes), *mode, *cell, "--json"])
-    evaluation.pop("_wall")
+    if evaluated is None:
+        evaluation = _run([sys.executable, "-m", "twincell.cli", "eval", "--task", task, "--policy", str(shipped),
+                           "--episodes", str(episodes), *mode, *cell, "--json"])
+        evaluation.pop("_wall")
+    else:
+        evaluation = _evaluation_of(evaluated, final, task, episodes)
     first = stages[0]
     return {
         "file": shipped.name, "sha256": file_sha256(shipped), "method": method, "commands": commands,
@@ -124,7 +139,8 @@ def ship(task: str, runs: Path, kinematic_steps: int, twin_steps: int, episodes:
                     f"{twin_steps}", final, episodes, twin_steps > 0, cell)
 
 
-def ship_run(task: str, method: str, run: Path, episodes: int, scenario: str | None = None) -> dict:
+def ship_run(task: str, method: str, run: Path, episodes: int, scenario: str | None = None,
+             evaluated: Path | None = None) -> dict:
     """Package a finished ``twincell train`` run (its folder's ``train.json`` names the exact command)."""
     summary_path = run / "train.json"
     if not summary_path.is_file():
@@ -146,7 +162,7 @@ def ship_run(task: str, method: str, run: Path, episodes: int, scenario: str | N
     extra = " " + " ".join(cell) if cell else ""
     return _package(task, method, [summary], [summary["command"]],
                     f"{summary['command']}; then python -m learn.ship --method {method} --tasks {task}{extra} --from {run}",
-                    run / "policy.policy", episodes, False, cell)
+                    run / "policy.policy", episodes, False, cell, evaluated)
 
 
 def reproducibility(twin_stage: bool) -> dict:
@@ -177,6 +193,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--from", dest="run", metavar="RUN",
                         help="package this finished training run (one task) instead of training")
+    parser.add_argument("--evaluated", metavar="JSON",
+                        help="with --from: the run's own `twincell eval ... --json` output, taken instead of evaluating "
+                             "again")
     parser.add_argument("--eval-only", action="store_true",
                         help="re-evaluate the shipped files (after a change to the twin or the controller)")
     args = parser.parse_args()
@@ -198,7 +217,8 @@ def main() -> None:
             entry["evaluation"] = evaluation
             entry["reproducible"] = reproducibility(entry["cell_steps_by_stage"].get("twin", 0) > 0)
         elif args.run:
-            entry = ship_run(task, args.method, Path(args.run), args.episodes, scenario)
+            entry = ship_run(task, args.method, Path(args.run), args.episodes, scenario,
+                             Path(args.evaluated) if args.evaluated else None)
         else:
             entry = ship(task, Path(args.runs), args.kinematic_steps, args.twin_steps, args.episodes, args.seed,
                          args.method, args.obstacle, args.motion)

@@ -90,3 +90,19 @@ def test_a_shipped_learning_curve_keeps_its_ends_and_at_most_400_rows(tmp_path):
     short = tmp_path / "short.csv"
     short.write_text("cell_steps,success_rate\n0,0\n64,1\n")
     assert len(list(csv.DictReader(open(thin_curve(short, tmp_path / "same.csv"))))) == 2
+
+
+def test_a_runs_own_evaluation_is_taken_only_for_its_task_size_and_a_policy_no_newer(tmp_path):
+    import os
+
+    from learn.ship import _evaluation_of
+
+    policy, evaluated = tmp_path / "policy.policy", tmp_path / "eval.json"
+    policy.write_bytes(b"weights")
+    evaluated.write_text(json.dumps({"task": "cube_push", "episodes": 200, "success_rate": 0.99}))
+    assert _evaluation_of(evaluated, policy, "cube_push", 200)["success_rate"] == 0.99
+    with pytest.raises(SystemExit, match="not pick_place over 200"):
+        _evaluation_of(evaluated, policy, "pick_place", 200)
+    os.utime(policy, (evaluated.stat().st_mtime + 10,) * 2)  # the policy was written again after its evaluation
+    with pytest.raises(SystemExit, match="older than"):
+        _evaluation_of(evaluated, policy, "cube_push", 200)
