@@ -233,7 +233,9 @@ def _table(result: dict, names: dict, paper: dict, intro: str) -> str:
             if c:
                 lines.append(f"- {name}, {task}: {c['cell_steps']:,} cell steps, {c['wall_clock_s']:.0f} s of training; "
                              f"`{c['command']}`")
-    lines += ["", "Where ours misses the paper's: " + ("; ".join(misses) if misses else "nowhere among the cells trained") + "."]
+    lines += ["", "Where ours misses the paper's: " + ("; ".join(misses) if misses else "nowhere among the cells trained") + ".",
+              "A baseline's miss means our version of it is weaker than the paper's own, so that cell's comparison is "
+              "not yet a fair one; the budgets in the commands above are below the paper's 5M steps."]
     if absent:
         lines.append(f"Not trained yet: {', '.join(absent)} (`python bench/paper.py --only ENTRY --train` ships the "
                      "missing cells of the rows this project trains with the budgets in `bench/paper.py`'s PLAN).")
@@ -340,13 +342,15 @@ def _curves_render(result: dict, out: Path, names: dict, png_name: str, label: s
     curves = result["curves"]
     if not curves:
         return "No learning curve is shipped yet (curves ship beside the policies of the rows this project trains)."
+    colours = {row: f"C{i}" for i, row in enumerate(names)}  # one colour a row in every panel
     fig, axes = plt.subplots(1, len(TASKS), figsize=(16, 3.4), sharey=True)
     for ax, task in zip(axes, TASKS):
         for key, c in sorted(curves.items()):
             row, t = key.split("/")
             if t != task:
                 continue
-            line, = ax.plot([s / 1e6 for s in c["steps"]], c["success"], label=names[row].split(" (")[0])
+            line, = ax.plot([s / 1e6 for s in c["steps"]], c["success"], label=names[row].split(" (")[0],
+                            color=colours[row])
             if c["converged_at"] is not None:
                 i = c["steps"].index(c["converged_at"])
                 ax.plot([c["converged_at"] / 1e6], [c["success"][i]], "o", color=line.get_color(), markersize=7,
