@@ -21,14 +21,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from capture.session import SessionConfig, run_session  # noqa: E402
+from twincell.paper import TABLE4  # noqa: E402
 from twincell.spec import CellSpec  # noqa: E402
 
 TASKS = ("pick_place", "drawer_open", "light_switch", "button_press", "cube_push")
-PAPER_TABLE4 = {  # (task, motion) -> success out of 30, the paper's Table 4 (its real cell)
-    ("pick_place", "1d"): 27, ("pick_place", "2d"): 26, ("drawer_open", "1d"): 29, ("drawer_open", "2d"): 29,
-    ("light_switch", "1d"): 29, ("light_switch", "2d"): 27, ("button_press", "1d"): 28, ("button_press", "2d"): 28,
-    ("cube_push", "1d"): 30, ("cube_push", "2d"): 29,
-}
+PAPER_TABLE4 = {cell: row[0] for cell, row in TABLE4.items()}  # (task, motion) -> the paper's success out of 30
 
 
 def run(tasks, motions, episodes, seed, ground_truth, out_dir: Path, progress) -> list[dict]:

@@ -23,11 +23,10 @@ from collections import Counter
 from pathlib import Path
 
 from capture.bus import free_port
+from twincell.paper import TABLE4
 from twincell.spec import TASK_NAMES
 
-PAPER_TABLE4_1D = {  # success, overtime, collision of 30, mean time s (the paper's physical cell, 1D)
-    "pick_place": (27, 3, 0, 11.7), "drawer_open": (29, 1, 0, 6.0), "light_switch": (29, 0, 1, 6.5),
-    "button_press": (28, 1, 1, 7.7), "cube_push": (30, 0, 0, 6.4)}
+PAPER_TABLE4_1D = {task: row for (task, motion), row in TABLE4.items() if motion == "1d"}  # success, overtime, collision, s
 
 
 def _twincell(*args: str, **kw) -> subprocess.Popen:

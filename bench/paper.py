@@ -31,8 +31,12 @@ from typing import Callable
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from learn.ship import eval_flags  # noqa: E402
+from learn.ship import eval_flags, shard_flags, twincell_json  # noqa: E402
 from learn.shipped import METHODS, method_dir  # noqa: E402
+from twincell.paper import FIG11 as PAPER_FIG11  # noqa: E402
+from twincell.paper import TABLE2 as PAPER_TABLE2  # noqa: E402
+from twincell.paper import TABLE3 as PAPER_TABLE3  # noqa: E402
+from twincell.paper import TABLE4 as PAPER_TABLE4  # noqa: E402
 from twincell.spec import TASK_NAMES  # noqa: E402
 
 DOCS = ROOT / "docs"
@@ -43,35 +47,6 @@ TASKS = ("pick_place", "drawer_open", "light_switch", "button_press", "cube_push
 assert set(TASKS) == set(TASK_NAMES)
 METHOD_NAMES = {"adaptive_ppo": "Adaptive PPO", "ppo": "PPO", "adaptive_sac": "Adaptive SAC", "sac": "SAC",
                 "improved_sac": "Improved SAC (Chen et al. [24])", "improved_ppo": "Improved PPO (Luijckers et al. [26])"}
-# The paper's Table 2: success rate, standard error, mean completion steps of the successful episodes.
-PAPER_TABLE2 = {
-    "adaptive_ppo": {"pick_place": (0.945, 0.016, 586.7), "drawer_open": (0.995, 0.005, 298.5),
-                     "light_switch": (0.975, 0.011, 323.5), "button_press": (0.98, 0.010, 383.2),
-                     "cube_push": (0.985, 0.009, 323.7)},
-    "ppo": {"pick_place": (0.66, 0.034, 895.4), "drawer_open": (0.905, 0.021, 387.8),
-            "light_switch": (0.745, 0.031, 532.4), "button_press": (0.77, 0.030, 566.5),
-            "cube_push": (0.945, 0.016, 390.2)},
-    "adaptive_sac": {"pick_place": (0.875, 0.023, 643.5), "drawer_open": (0.96, 0.014, 360.7),
-                     "light_switch": (0.945, 0.016, 348.6), "button_press": (0.94, 0.017, 356.5),
-                     "cube_push": (0.92, 0.019, 382.8)},
-    "sac": {"pick_place": (0.53, 0.035, 950.4), "drawer_open": (0.805, 0.028, 495.2),
-            "light_switch": (0.665, 0.033, 618.7), "button_press": (0.705, 0.032, 586.0),
-            "cube_push": (0.795, 0.029, 481.9)},
-    "improved_sac": {"pick_place": (0.815, 0.028, 683.5), "drawer_open": (0.99, 0.007, 267.3),
-                     "light_switch": (0.885, 0.023, 461.8), "button_press": (0.965, 0.013, 498.8),
-                     "cube_push": (0.925, 0.019, 319.5)},
-    "improved_ppo": {"pick_place": (0.705, 0.032, 672.8), "drawer_open": (0.925, 0.019, 333.5),
-                     "light_switch": (0.955, 0.015, 512.2), "button_press": (0.91, 0.020, 343.6),
-                     "cube_push": (0.96, 0.014, 299.4)},
-}
-# The paper's Table 4 (its physical cell, 30 episodes a row): success, overtime, collision, mean time (s).
-PAPER_TABLE4 = {
-    ("pick_place", "1d"): (27, 3, 0, 11.7), ("pick_place", "2d"): (26, 3, 1, 12.5),
-    ("drawer_open", "1d"): (29, 1, 0, 6.0), ("drawer_open", "2d"): (29, 1, 0, 8.1),
-    ("light_switch", "1d"): (29, 0, 1, 6.5), ("light_switch", "2d"): (27, 2, 1, 6.9),
-    ("button_press", "1d"): (28, 1, 1, 7.7), ("button_press", "2d"): (28, 2, 0, 8.4),
-    ("cube_push", "1d"): (30, 0, 0, 6.4), ("cube_push", "2d"): (29, 1, 0, 8.5),
-}
 
 
 @dataclass(frozen=True)
@@ -86,11 +61,10 @@ class Entry:
 ENTRIES: dict[str, Entry] = {}
 
 
-def entry(name: str, title: str, inputs: Callable[[], dict], render: Callable[[dict, Path], str]):
-    def register(compute: Callable[..., dict]):
-        ENTRIES[name] = Entry(name, title, inputs, compute, render)
-        return compute
-    return register
+def register(name: str, title: str, inputs: Callable[[], dict], compute: Callable[..., dict],
+             render: Callable[[dict, Path], str]) -> Entry:
+    ENTRIES[name] = Entry(name, title, inputs, compute, render)
+    return ENTRIES[name]
 
 
 # -- what each row trains, and where it ships ------------------------------------------------------------------------
@@ -98,20 +72,6 @@ def entry(name: str, title: str, inputs: Callable[[], dict], render: Callable[[d
 # policy, trained and evaluated by ``python -m learn.ship`` with these arguments (``--train`` ships a missing cell).
 TABLE3_NAMES = {"plate-large_1d": "Obstacle plate (20×10 cm)", "bar_1d": "Obstacle bar (5×20 cm)",
                 "plate_2d": "2D obstacle", "plate_3d": "3D obstacle"}
-PAPER_TABLE3 = {
-    "plate-large_1d": {"pick_place": (0.895, 0.022, 640.5), "drawer_open": (0.99, 0.007, 363.7),
-                       "light_switch": (0.95, 0.015, 353.3), "button_press": (0.935, 0.017, 361.3),
-                       "cube_push": (0.965, 0.013, 433.1)},
-    "bar_1d": {"pick_place": (0.93, 0.018, 618.4), "drawer_open": (0.965, 0.013, 398.9),
-               "light_switch": (0.94, 0.017, 362.3), "button_press": (0.965, 0.013, 377.3),
-               "cube_push": (0.97, 0.012, 412.9)},
-    "plate_2d": {"pick_place": (0.915, 0.020, 622.7), "drawer_open": (0.96, 0.014, 406.3),
-                 "light_switch": (0.935, 0.017, 345.0), "button_press": (0.95, 0.015, 417.9),
-                 "cube_push": (0.975, 0.011, 423.5)},
-    "plate_3d": {"pick_place": (0.895, 0.022, 640.2), "drawer_open": (0.925, 0.019, 428.1),
-                 "light_switch": (0.905, 0.021, 334.4), "button_press": (0.955, 0.015, 445.7),
-                 "cube_push": (0.93, 0.018, 459.6)},
-}
 _ADAPTIVE = {"default": ["--kinematic-steps", "300000", "--twin-steps", "0"],
              "pick_place": ["--kinematic-steps", "300000", "--twin-steps", "200000"]}
 PLAN = {  # (method, scenario) -> task (or "default") -> learn.ship arguments
@@ -285,8 +245,7 @@ def _fig10_render(result: dict, out: Path) -> str:
 
 
 def _grid(name: str, title: str, rows: list, render) -> None:
-    ENTRIES[name] = Entry(name, title, lambda: _rows_inputs(rows), lambda inputs, train=False: _rows_compute(rows, train),
-                          render)
+    register(name, title, lambda: _rows_inputs(rows), lambda inputs, train=False: _rows_compute(rows, train), render)
 
 
 _grid("table2", "Table 2: success and completion steps of the six methods", TABLE2_ROWS, _table2_render)
@@ -377,10 +336,9 @@ def _curves_render(result: dict, out: Path, names: dict, png_name: str, label: s
 
 
 def _curves(name: str, title: str, rows: list, names: dict, png: str, label: str) -> None:
-    ENTRIES[name] = Entry(name, title, lambda: {"curves": {k: _sha(p) for k, p in _curve_files(rows).items()},
-                                                "rule": CONVERGENCE},
-                          lambda inputs, train=False: _curves_compute(rows),
-                          lambda result, out: _curves_render(result, out, names, png, label))
+    register(name, title, lambda: {"curves": {k: _sha(p) for k, p in _curve_files(rows).items()}, "rule": CONVERGENCE},
+             lambda inputs, train=False: _curves_compute(rows),
+             lambda result, out: _curves_render(result, out, names, png, label))
 
 
 _curves("fig9", "Fig. 9: learning curves with the convergence step", TABLE2_ROWS, METHOD_NAMES, "fig9.png", "Fig. 9")
@@ -406,14 +364,10 @@ def train_eval_cell(stages: list[list[str]], evaluate: list[str]) -> dict:
     path = CACHE / CELLS / f"{key}.json"
     if path.is_file():
         return json.loads(path.read_text())
-    twincell = [sys.executable, "-m", "twincell.cli"]
 
     def call(args: list[str]) -> dict:
         print(f"paper: twincell {' '.join(args)}", file=sys.stderr)
-        done = subprocess.run(twincell + args + ["--json"], cwd=ROOT, capture_output=True, text=True)
-        if done.returncode:
-            raise SystemExit(f"paper: `twincell {' '.join(args)}` failed:\n{done.stderr[-2000:]}")
-        return json.loads(done.stdout.strip().splitlines()[-1])
+        return twincell_json(args + ["--json"], cwd=ROOT)
 
     commands, summaries, policy = [], [], None
     for k, stage in enumerate(stages):
@@ -434,7 +388,7 @@ def train_eval_cell(stages: list[list[str]], evaluate: list[str]) -> dict:
 
 
 def _method_flags(method: str) -> list[str]:
-    return [*METHODS[method], "--task-zone", "0", *(["--shards", "2"] if "--algo" not in METHODS[method] else [])]
+    return [*METHODS[method], "--task-zone", "0", *shard_flags(method)]
 
 
 # Fig. 11: pick_place success against the reward factor α for each method this project trains. The grid and the
@@ -444,8 +398,6 @@ FIG11_ALPHAS = (0.5, 0.8, 1.0, 1.2)
 FIG11_EPISODES = 100
 FIG11_STEPS = {"adaptive_ppo": 300_000, "ppo": 1_000_000, "adaptive_sac": 1_000_000, "sac": 1_000_000,
                "improved_sac": 1_000_000, "improved_ppo": 1_000_000}
-PAPER_FIG11 = {"adaptive_ppo": (0.895, 0.945), "ppo": (0.525, 0.725), "adaptive_sac": (0.795, 0.875),
-               "sac": (0.415, 0.60)}  # the ranges the paper reports over α
 
 
 def _fig11_cells() -> dict[str, tuple[list[str], list[str]]]:
@@ -499,9 +451,8 @@ def _fig11_render(result: dict, out: Path) -> str:
                       f"budgets (cell steps): {budgets}. The paper trained 5M steps a cell.", "", *lines])
 
 
-ENTRIES["fig11"] = Entry("fig11", "Fig. 11: pick_place success across the reward factor α",
-                         lambda: _grid_inputs(_fig11_cells()), lambda inputs, train=False: _grid_compute(_fig11_cells()),
-                         _fig11_render)
+register("fig11", "Fig. 11: pick_place success across the reward factor α", lambda: _grid_inputs(_fig11_cells()),
+         lambda inputs, train=False: _grid_compute(_fig11_cells()), _fig11_render)
 
 
 # Seeds: adaptive PPO retrained by each task's manifest command with 4 more training seeds (the shipped one is seed 0),
@@ -546,9 +497,8 @@ def _seeds_render(result: dict, out: Path) -> str:
     return "\n".join(lines)
 
 
-ENTRIES["seeds"] = Entry("seeds", "Seed variance: adaptive PPO over 5 training seeds",
-                         lambda: _grid_inputs(_seed_cells()), lambda inputs, train=False: _grid_compute(_seed_cells()),
-                         _seeds_render)
+register("seeds", "Seed variance: adaptive PPO over 5 training seeds", lambda: _grid_inputs(_seed_cells()),
+         lambda inputs, train=False: _grid_compute(_seed_cells()), _seeds_render)
 
 
 # -- Table 4: closed loop with perception in the loop ---------------------------------------------------------------
@@ -592,7 +542,7 @@ def _table4_render(result: dict, out: Path) -> str:
     return "\n".join(lines)
 
 
-entry("table4", "Table 4: the closed loop with perception, 1D and 2D", _table4_inputs, _table4_render)(_table4_compute)
+register("table4", "Table 4: the closed loop with perception, 1D and 2D", _table4_inputs, _table4_compute, _table4_render)
 
 
 # -- Fig. 8: the BO study ---------------------------------------------------------------------------------------------
@@ -616,7 +566,7 @@ def _fig8_render(result: dict, out: Path) -> str:
                      [f"![{name}]({name})" for name in result["plots"]])
 
 
-entry("fig8", "Fig. 8: the BO study of D_T, D_F and D_S", _fig8_inputs, _fig8_render)(_fig8_compute)
+register("fig8", "Fig. 8: the BO study of D_T, D_F and D_S", _fig8_inputs, _fig8_compute, _fig8_render)
 
 
 # -- the runner -----------------------------------------------------------------------------------------------------

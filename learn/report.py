@@ -13,10 +13,10 @@ from pathlib import Path
 
 from learn.shipped import read_manifest
 from learn.train import plot_learning_curves
+from twincell.paper import TABLE2
 
 # The paper's Table 2 (adaptive PPO row), success rates, for comparison.
-PAPER_ADAPTIVE_PPO = {"pick_place": 0.945, "drawer_open": 0.995, "light_switch": 0.975, "button_press": 0.98,
-                      "cube_push": 0.985}
+PAPER_ADAPTIVE_PPO = {task: cell[0] for task, cell in TABLE2["adaptive_ppo"].items()}
 
 
 def _row(task: str, ev: dict, extra: str = "") -> str:

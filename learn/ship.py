@@ -19,7 +19,6 @@ import json
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 from learn.policy import file_sha256
@@ -28,14 +27,13 @@ from twincell.spec import TASK_NAMES
 
 
 
-def _run(cmd: list[str]) -> dict:
-    start = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+def twincell_json(args: list[str], cwd: Path | None = None) -> dict:
+    """``twincell ARGS`` (ARGS ending in ``--json``) in a subprocess of this interpreter: the JSON of its last output
+    line; a failure exits with the command and the end of its stderr."""
+    proc = subprocess.run([sys.executable, "-m", "twincell.cli", *args], capture_output=True, text=True, cwd=cwd)
     if proc.returncode != 0:
-        sys.exit(f"ship: `{' '.join(cmd)}` failed:\n{proc.stderr[-2000:]}")
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
-    out["_wall"] = time.perf_counter() - start
-    return out
+        sys.exit(f"`twincell {' '.join(args)}` failed:\n{proc.stderr[-2000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def thin_curve(source: Path, target: Path, rows: int = 400) -> Path:
@@ -68,6 +66,12 @@ def _evaluation_of(path: Path, policy: Path, task: str, episodes: int) -> dict:
     return evaluation
 
 
+def shard_flags(method: str) -> list[str]:
+    """A PPO baseline trains its kinematic cells in 2 processes (its budgets are millions of steps); adaptive PPO keeps
+    the one process its manifests' commands name, and SAC's learner, not its cells, is what takes the time."""
+    return ["--shards", "2"] if method != "adaptive_ppo" and "--algo" not in METHODS[method] else []
+
+
 def eval_flags(method: str) -> list[str]:
     """The ``twincell eval`` flags that run a method's policy as it was trained: its flags but the algorithm."""
     flags = list(METHODS[method])
@@ -89,9 +93,8 @@ def _package(task: str, method: str, stages: list[dict], commands: list[str], co
         thin_curve(curve, folder / f"{task}_learning_curve.csv")
     mode = eval_flags(method)
     if evaluated is None:
-        evaluation = _run([sys.executable, "-m", "twincell.cli", "eval", "--task", task, "--policy", str(shipped),
-                           "--episodes", str(episodes), *mode, *cell, "--json"])
-        evaluation.pop("_wall")
+        evaluation = twincell_json(["eval", "--task", task, "--policy", str(shipped), "--episodes", str(episodes), *mode,
+                                    *cell, "--json"])
     else:
         evaluation = _evaluation_of(evaluated, final, task, episodes)
     first = stages[0]
@@ -116,21 +119,19 @@ def _scenario(cell: list[str]) -> str | None:
 
 def ship(task: str, runs: Path, kinematic_steps: int, twin_steps: int, episodes: int, seed: int,
          method: str = "adaptive_ppo", obstacle: str = "plate", motion: str = "1d") -> dict:
-    twincell = [sys.executable, "-m", "twincell.cli"]
     cell = _cell(obstacle, motion)
     flags = METHODS[method] + cell
     name = "_".join([task] + ([method] if method != "adaptive_ppo" else []) + ([_scenario(cell)] if cell else []))
     # Trained on the paper's switch (the policy is asked whenever D_ro <= D_T, near the target too), as
-    # the shipped files were; evaluated, like every session, with the task zone. The baselines train on both
-    # cores (their budgets are the paper's millions of steps).
+    # the shipped files were; evaluated, like every session, with the task zone.
     pre = ["train", "--task", task, *flags, "--backend", "kinematic", "--steps", str(kinematic_steps), "--seed",
-           str(seed), "--task-zone", "0", *(["--shards", "2"] if method != "adaptive_ppo" else []),
+           str(seed), "--task-zone", "0", *shard_flags(method),
            "-o", str(runs / f"{name}_kinematic"), "--json"]
-    pre_summary = _run(twincell + pre)
+    pre_summary = twincell_json(pre)
     fine = ["train", "--task", task, *flags, "--backend", "twin", "--steps", str(twin_steps), "--seed", str(seed),
             "--task-zone", "0", "--init", str(runs / f"{name}_kinematic" / "policy.policy"), "-o", str(runs / name),
             "--json"]
-    fine_summary = _run(twincell + fine) if twin_steps > 0 else None
+    fine_summary = twincell_json(fine) if twin_steps > 0 else None
     final = runs / name / "policy.policy" if fine_summary else runs / f"{name}_kinematic" / "policy.policy"
     stages = [pre_summary] + ([fine_summary] if fine_summary else [])
     extra = (f" --method {method}" if method != "adaptive_ppo" else "") + (" " + " ".join(cell) if cell else "")
@@ -210,10 +211,9 @@ def main() -> None:
         if args.eval_only:
             entry = manifest["policies"][task]
             mode = eval_flags(args.method)
-            evaluation = _run([sys.executable, "-m", "twincell.cli", "eval", "--task", task, "--policy",
-                               str(method_dir(args.method, scenario) / entry["file"]), "--episodes",
-                               str(args.episodes), *mode, *cell, "--json"])
-            evaluation.pop("_wall")
+            evaluation = twincell_json(["eval", "--task", task, "--policy",
+                                        str(method_dir(args.method, scenario) / entry["file"]), "--episodes",
+                                        str(args.episodes), *mode, *cell, "--json"])
             entry["evaluation"] = evaluation
             entry["reproducible"] = reproducibility(entry["cell_steps_by_stage"].get("twin", 0) > 0)
         elif args.run:

@@ -26,11 +26,12 @@ from functools import partial
 from pathlib import Path
 
 from twincell.errors import ConfigError
+from twincell.paper import PARAMS
 
 __all__ = ["select_worlds", "split_held_out", "prepare", "evaluate_world", "evaluate_on_worlds", "compare_on_worlds",
            "PAPER_PARAMS", "METRIC_OF"]
 
-PAPER_PARAMS = {"D_T": 0.29, "D_F": 0.18, "D_S": 0.037}
+PAPER_PARAMS = PARAMS  # §4.2.1 (twincell.paper)
 METRIC_OF = {"success": "success_rate", "overtime": "overtime_rate", "collision": "collision_rate"}
 
 # Per process: the logged worlds and one loop per log's settings, built once (the parent's are inherited by the

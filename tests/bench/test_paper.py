@@ -32,7 +32,7 @@ def test_an_entry_is_cached_by_its_inputs_and_a_changed_input_makes_it_stale(pap
         return {"value": inputs["budget"] * 2}
 
     paper.ENTRIES.clear()
-    paper.entry("toy", "Toy: a doubled budget", lambda: dict(knob), lambda r, out: f"value {r['value']}")(compute)
+    paper.register("toy", "Toy: a doubled budget", lambda: dict(knob), compute, lambda r, out: f"value {r['value']}")
     toy = paper.ENTRIES["toy"]
     assert paper.status(toy) == "not computed"
     record = paper.run_entry(toy)
