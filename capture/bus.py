@@ -210,11 +210,16 @@ class Publisher:
 
 class Subscription:
     """Everything published on a key expression, in arrival order, in an unbounded queue (nothing is
-    dropped on our side; Zenoh's reliable transport blocks the publisher instead)."""
+    dropped on our side; Zenoh's reliable transport blocks the publisher instead).
+
+    A ``queue.Queue``, not a ``SimpleQueue``: CPython 3.11's ``SimpleQueue.get(timeout=...)`` blocks for
+    ever when a signal interrupts its wait while another thread holds the GIL and the deadline passes
+    meanwhile (it then waits with a negative timeout, which means no timeout). A recorder waiting on an
+    idle bus lost its SIGTERM that way one time in three."""
 
     def __init__(self, bus: "Bus", key_exprs: list[str]) -> None:
         self._bus = bus
-        self._queue: queue.SimpleQueue[Sample] = queue.SimpleQueue()
+        self._queue: queue.Queue[Sample] = queue.Queue()
         self._last: dict[str, int] = {}
         self._subs = [bus.session.declare_subscriber(k, self._on_sample) for k in key_exprs]
 

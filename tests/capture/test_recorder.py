@@ -376,6 +376,73 @@ if __name__ == "__main__":       # the publisher process of these tests
     publish(a.port, a.n, a.rate, a.images, a.malformed_at)
 
 
+def test_a_signal_never_turns_a_timed_wait_on_the_bus_into_a_hang():
+    """A signal that interrupts ``Subscription.get(timeout)`` while another thread holds the GIL (Zenoh's
+    callback thread, in a node) must leave a wait that still ends: CPython 3.11's SimpleQueue then waited
+    for ever (14 of 300 such waits here), which is how a session's recorder lost its SIGTERM. A watchdog
+    publishes on the topic to end a wait that hung, so that the test fails instead of hanging."""
+    import random
+    import threading
+
+    from capture.bus import Bus, BusConfig
+
+    bus = Bus(BusConfig(cell=CELL), node="sigtest")
+    sub = bus.subscribe("sigtest/wake")
+    wake = bus.publisher("sigtest/wake")
+    done = threading.Event()
+    waiting_since = [None]
+
+    def hold_the_gil_and_watch() -> None:
+        while not done.is_set():
+            sum(range(1000))
+            began = waiting_since[0]
+            if began is not None and time.monotonic() - began > 2.0:
+                wake.put(b"the wait hung")
+                waiting_since[0] = None
+
+    previous = signal.signal(signal.SIGALRM, lambda *_: None)
+    busy = threading.Thread(target=hold_the_gil_and_watch, daemon=True)
+    busy.start()
+    rng = random.Random(0)
+    hung = 0
+    try:
+        for _ in range(200):
+            signal.setitimer(signal.ITIMER_REAL, rng.uniform(0.0, 0.03))
+            waiting_since[0] = time.monotonic()
+            hung += sub.get(timeout=0.03) is not None
+            waiting_since[0] = None
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+        done.set()
+        busy.join()
+        sub.close()
+        bus.close()
+    assert hung == 0, f"{hung} of 200 waits of 0.03 s, each interrupted by a signal, never ended by themselves"
+
+
+def test_a_recorder_on_an_idle_bus_stops_at_every_sigterm(tmp_path):
+    """The session stops its recorder with SIGTERM once the cell is quiet; that stop must never be lost
+    (it was, one time in three, before the bus's queue was a queue.Queue)."""
+    bus = json.dumps({"cell": CELL, "listen": ["tcp/127.0.0.1:0"]})
+    for i in range(6):
+        out = tmp_path / f"idle{i}.mcap"
+        proc = subprocess.Popen([sys.executable, "-m", "capture.recorder", "--bus", bus, "-o", str(out)], env=ENV,
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            assert proc.stderr.readline().strip() == "recorder: ready"
+            time.sleep(0.1 + 0.05 * i)
+            proc.send_signal(signal.SIGTERM)
+            out_text, _ = proc.communicate(timeout=20)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+        assert proc.returncode == 0
+        assert json.loads(out_text.strip().splitlines()[-1])["files"] == [str(out)]
+        assert [m.topic for m in LogReader(out).messages()] == [f"twincell/{CELL}/stats/recorder"]  # finished
+
+
 def test_a_hung_zenoh_close_is_left_behind_not_waited_on():
     import time as _time
 

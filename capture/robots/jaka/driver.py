@@ -244,7 +244,9 @@ class JakaDriver:
         self._events: queue.SimpleQueue[SafetyEvent] = queue.SimpleQueue()
         self._lock = threading.Lock()  # segments, outcome, latest state
         self._send_lock = threading.Lock()  # one writer on the command socket; pending in send order
-        self._pending: deque[tuple[str, float, queue.SimpleQueue | None]] = deque()
+        # A reply's waiter is a queue.Queue: a SimpleQueue's timed get can block for ever after a signal
+        # (CPython 3.11; capture.bus.Subscription says how), and Ctrl-C must not hang a request.
+        self._pending: deque[tuple[str, float, queue.Queue | None]] = deque()
         self._stop = threading.Event()
         self._halt = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -371,7 +373,7 @@ class JakaDriver:
             self._fault("controller_error", f"driver thread {threading.current_thread().name} failed: {error!r}")
 
     # -- the command channel ------------------------------------------------------------------------------
-    def _send(self, command: P.Command, waiter: queue.SimpleQueue | None) -> None:
+    def _send(self, command: P.Command, waiter: queue.Queue | None) -> None:
         data = P.encode(command)
         with self._send_lock:
             if self._cmd is None:
@@ -390,7 +392,7 @@ class JakaDriver:
 
     def _request(self, command: P.Command) -> P.Reply:
         """Send and wait for the reply; JakaStartupError when refused or unanswered."""
-        waiter: queue.SimpleQueue = queue.SimpleQueue()
+        waiter: queue.Queue = queue.Queue()
         self._send(command, waiter)
         try:
             reply = waiter.get(timeout=self.config.reply_timeout)
@@ -704,7 +706,7 @@ class JakaDriver:
             for t in self._threads:
                 if t.name == "jaka-driver-servo":
                     t.join(timeout)
-            waiter: queue.SimpleQueue = queue.SimpleQueue()
+            waiter: queue.Queue = queue.Queue()
             try:
                 self._send(P.servo_move(False), waiter)
                 waiter.get(timeout=self.config.reply_timeout)
