@@ -89,7 +89,7 @@ def _package(task: str, method: str, stages: list[dict], commands: list[str], co
     shipped = folder / f"{task}.policy"
     shutil.copyfile(final, shipped)
     curve = final.parent / "learning_curve.csv"
-    if (method != "adaptive_ppo" or cell) and curve.is_file():
+    if curve.is_file():  # Fig. 9 and Fig. 13 plot these
         thin_curve(curve, folder / f"{task}_learning_curve.csv")
     mode = eval_flags(method)
     if evaluated is None:

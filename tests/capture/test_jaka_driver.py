@@ -4,6 +4,7 @@ emulator's physics, refusals before the wire, and each fault ending in its named
 from __future__ import annotations
 
 import math
+import re
 import threading
 import time
 
@@ -16,6 +17,7 @@ from capture.robots.jaka.driver import (OUTCOMES, CommandRefused, DriverConfig, 
                                         JakaDriver, JakaStartupError)
 from capture.robots.jaka.emulator import EmulatorConfig, JakaEmulator
 from planning import zu3
+from twincell.errors import ConfigError
 
 pytestmark = pytest.mark.filterwarnings("error::pytest.PytestUnhandledThreadExceptionWarning")
 
@@ -199,6 +201,13 @@ def test_a_refused_connection_names_the_address_and_what_to_check():
     port = free_port()
     with pytest.raises(JakaConnectionError, match=f"127.0.0.1:{port}.*check"):
         JakaDriver(DriverConfig(command_port=free_port(), state_port=port, connect_timeout=0.5)).start()
+
+
+@pytest.mark.parametrize("field, unit", [("watchdog", "(s)"), ("home_speed", "(rad/s)"), ("home_accel", "(rad/s^2)"),
+                                         ("home_tolerance", "(rad)")])
+def test_a_bad_driver_setting_is_refused_in_its_own_unit(field, unit):
+    with pytest.raises(ConfigError, match=re.escape(f"DriverConfig.{field} must be a positive number {unit}, got -1")):
+        DriverConfig(**{field: -1})
 
 
 def test_startup_refuses_a_controller_in_emergency_stop(cell):

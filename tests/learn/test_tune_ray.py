@@ -1,19 +1,11 @@
 """``--ray``: the study's trials on a real Ray head (2 CPUs, loopback), with the synthetic trial function.
 
-The head is a ``ray start --head --block`` process in its own session, started and stopped by this
-module (SIGTERM to its process group, SIGKILL if it has not gone in 5 s, then any process whose command
-line names the head's temporary folder), so nothing outlives the test.
+The head is ``replay.fleet.local_ray_head``'s (``ray start --head --block`` in a session of its own, stopped
+with everything it started), the one the fleet's benchmark and tests use.
 """
 
 from __future__ import annotations
 
-import os
-import signal
-import socket
-import subprocess
-import sys
-import tempfile
-import time
 from pathlib import Path
 
 import pytest
@@ -24,63 +16,20 @@ from learn.tune_testing import synthetic_trial
 pytestmark = pytest.mark.slow
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def ray_head():
     pytest.importorskip("ray.tune")
     import ray
 
-    port = _free_port()
-    temp = tempfile.mkdtemp(prefix="rayt", dir="/tmp")  # short: Ray's socket paths must fit 107 characters
-    ray_bin = Path(sys.executable).parent / "ray"
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
-    log = open(Path(temp) / "head.log", "w")
-    head = subprocess.Popen([str(ray_bin), "start", "--head", "--block", "--num-cpus", "2", "--node-ip-address",
-                             "127.0.0.1", "--port", str(port), "--include-dashboard", "false", "--temp-dir", temp,
-                             "--disable-usage-stats"], env=env, stdout=log, stderr=subprocess.STDOUT,
-                            start_new_session=True)
-    address = f"127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                ray.init(address=address, log_to_driver=False)
-                cpus = ray.cluster_resources().get("CPU")
-                ray.shutdown()
-                break
-            except Exception:
-                if head.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"the Ray head did not start: {(Path(temp) / 'head.log').read_text()[-2000:]}")
-                time.sleep(0.5)
-        assert cpus == 2
-        yield address
-    finally:
-        os.killpg(head.pid, signal.SIGTERM)
+    from replay.fleet import local_ray_head
+
+    with local_ray_head(num_cpus=2) as address:
+        ray.init(address=address, log_to_driver=False)
         try:
-            head.wait(5)
-        except subprocess.TimeoutExpired:
-            os.killpg(head.pid, signal.SIGKILL)
-            head.wait(10)
-        log.close()
-        for pid in _pids_using(temp):  # anything of this head's that left its process group
-            os.kill(pid, signal.SIGKILL)
-
-
-def _pids_using(temp: str) -> list[int]:
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                if temp in (entry / "cmdline").read_bytes().decode(errors="replace"):
-                    pids.append(int(entry.name))
-            except OSError:
-                pass
-    return pids
+            assert ray.cluster_resources().get("CPU") == 2
+        finally:
+            ray.shutdown()
+        yield address
 
 
 def test_ray_study_runs_trials_in_parallel_and_logs_them(ray_head, tmp_path, monkeypatch):

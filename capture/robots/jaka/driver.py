@@ -130,11 +130,13 @@ class DriverConfig:
     def __post_init__(self) -> None:
         if self.segment_end not in ("twin", "rest"):
             raise ConfigError(f"segment_end must be 'twin' or 'rest', got {self.segment_end!r}")
-        for name in ("servo_cycle", "control_period", "watchdog", "state_timeout", "reply_timeout",
-                     "connect_timeout", "startup_timeout", "home_speed", "home_accel", "home_tolerance"):
+        units = {**dict.fromkeys(("servo_cycle", "control_period", "watchdog", "state_timeout", "reply_timeout",
+                                  "connect_timeout", "startup_timeout"), "s"),
+                 "home_speed": "rad/s", "home_accel": "rad/s^2", "home_tolerance": "rad"}
+        for name, unit in units.items():
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ConfigError(f"DriverConfig.{name} must be a positive number of seconds, got {value!r}")
+                raise ConfigError(f"DriverConfig.{name} must be a positive number ({unit}), got {value!r}")
         if self.watchdog < 2 * self.servo_cycle:
             raise ConfigError(f"watchdog ({self.watchdog} s) must be at least two servo cycles")
         for name in ("lower", "upper", "velocity_limit"):
