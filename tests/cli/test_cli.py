@@ -42,9 +42,9 @@ def test_snapshot_writes_colour_and_depth_pngs(tmp_path, capsys):
     printed = json.loads(capsys.readouterr().out)
     assert printed["color"] == str(out) and printed["depth"] == str(tmp_path / "view_depth.png")
     assert (printed["task"], printed["seed"], printed["width"], printed["height"]) == ("button_press", 1, 320, 240)
-    colour, depth = Image.open(out), Image.open(tmp_path / "view_depth.png")
-    assert colour.size == depth.size == (320, 240)
-    assert len(np.unique(np.asarray(colour).reshape(-1, 3), axis=0)) > 50  # a scene, not a blank image
+    with Image.open(out) as colour, Image.open(tmp_path / "view_depth.png") as depth:
+        assert colour.size == depth.size == (320, 240)
+        assert len(np.unique(np.asarray(colour).reshape(-1, 3), axis=0)) > 50  # a scene, not a blank image
 
 
 def test_version_is_the_package_version():

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import gc
 import subprocess
 import sys
 import warnings
@@ -43,6 +44,7 @@ def test_an_id_takes_the_usual_overrides_and_keeps_its_task():
 
 
 def _check_without_warnings(env: gym.Env, **options) -> None:
+    gc.collect()  # what earlier tests left for the collector (an unclosed file's ResourceWarning) is not this env's
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env, **options)

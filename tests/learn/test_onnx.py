@@ -4,6 +4,7 @@ planner logged, and the model says what it holds."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -71,7 +72,7 @@ def test_the_model_says_what_it_holds(exported):
 
 def test_the_same_policy_exports_to_the_same_bytes(exported, tmp_path):
     again = export_onnx("pick_place", tmp_path / "again.onnx")
-    assert open(again.output, "rb").read() == open(exported["pick_place"].output, "rb").read()
+    assert Path(again.output).read_bytes() == Path(exported["pick_place"].output).read_bytes()
 
 
 def test_the_observation_layout_names_eq5_as_planning_computes_it():

@@ -83,13 +83,13 @@ def test_a_shipped_learning_curve_keeps_its_ends_and_at_most_400_rows(tmp_path):
 
     source = tmp_path / "curve.csv"
     source.write_text("cell_steps,success_rate\n" + "".join(f"{64 * k},{k / 12000}\n" for k in range(12000)))
-    rows = list(csv.DictReader(open(thin_curve(source, tmp_path / "thin.csv"))))
+    rows = list(csv.DictReader(thin_curve(source, tmp_path / "thin.csv").read_text().splitlines()))
     assert len(rows) == 400 and rows[0]["cell_steps"] == "0" and rows[-1]["cell_steps"] == str(64 * 11999)
     steps = [int(r["cell_steps"]) for r in rows]
     assert steps == sorted(steps) and max(b - a for a, b in zip(steps, steps[1:])) <= 64 * 31
     short = tmp_path / "short.csv"
     short.write_text("cell_steps,success_rate\n0,0\n64,1\n")
-    assert len(list(csv.DictReader(open(thin_curve(short, tmp_path / "same.csv"))))) == 2
+    assert len(list(csv.DictReader(thin_curve(short, tmp_path / "same.csv").read_text().splitlines()))) == 2
 
 
 def test_a_runs_own_evaluation_is_taken_only_for_its_task_size_and_a_policy_no_newer(tmp_path):
