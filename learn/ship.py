@@ -222,9 +222,14 @@ def main() -> None:
         else:
             entry = ship(task, Path(args.runs), args.kinematic_steps, args.twin_steps, args.episodes, args.seed,
                          args.method, args.obstacle, args.motion)
+        # Read again just before writing: another ship of the same folder (another task, trained meanwhile) may have
+        # written its entry since this one started, and it must not be lost.
+        manifest = read_manifest(args.method, scenario)
         manifest.setdefault("policies", {})[task] = entry
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(manifest, indent=2) + "\n")
+        partial = path.with_name(path.name + ".partial")
+        partial.write_text(json.dumps(manifest, indent=2) + "\n")
+        partial.replace(path)  # whole or not at all
         ev = entry["evaluation"]
         print(f"{task}: success {ev['success_rate']:.1%}, collision {ev['collision_rate']:.1%}, overtime "
               f"{ev['overtime_rate']:.1%}, {entry['cell_steps']:,} cell steps, {entry['wall_clock_s']:.0f} s")

@@ -59,6 +59,28 @@ def test_every_shipped_baseline_matches_its_manifest_and_was_trained_as_its_meth
         assert entry["evaluation"]["episodes"] == 200
 
 
+def test_every_shipped_scenario_policy_was_trained_in_its_scenario():
+    """Table 3's cells (``learn/policies/scenarios/OBSTACLE_MOTION``) and the 1D policies: each file is its manifest's,
+    adaptive PPO trained on that obstacle and motion, its command names them, its learning curve ships beside it."""
+    from learn.shipped import SCENARIOS, method_dir
+
+    cells = [(s, t) for s in SCENARIOS for t in read_manifest("adaptive_ppo", s)["policies"]]
+    if not cells:
+        pytest.skip("no scenario shipped yet")
+    for scenario, task in cells:
+        entry = read_manifest("adaptive_ppo", scenario)["policies"][task]
+        path = method_dir("adaptive_ppo", scenario) / entry["file"]
+        assert file_sha256(path) == entry["sha256"], f"{scenario}/{task}"
+        env = load_policy(path, task).meta["env"]
+        obstacle, motion = SCENARIOS[scenario]
+        assert (env["mode"], env["obstacle"], env["motion"]) == ("adaptive", obstacle, motion)
+        assert f"--obstacle {obstacle} --motion {motion}" in entry["command"]
+        assert (method_dir("adaptive_ppo", scenario) / f"{task}_learning_curve.csv").is_file()
+        assert entry["evaluation"]["episodes"] == 200
+    for task in read_manifest()["policies"]:  # Fig. 9's adaptive-PPO curves
+        assert (POLICY_DIR / f"{task}_learning_curve.csv").is_file() or task == "pick_place"
+
+
 def test_table_3_scenarios_ship_beside_the_1d_policies_and_bad_names_are_refused():
     from learn.shipped import POLICY_DIR as root
     from learn.shipped import method_dir, scenario_name
