@@ -379,7 +379,7 @@ if __name__ == "__main__":       # the publisher process of these tests
 def test_a_signal_never_turns_a_timed_wait_on_the_bus_into_a_hang():
     """A signal that interrupts ``Subscription.get(timeout)`` while another thread holds the GIL (Zenoh's
     callback thread, in a node) must leave a wait that still ends: CPython 3.11's SimpleQueue then waited
-    for ever (14 of 300 such waits here), which is how a session's recorder lost its SIGTERM. A watchdog
+    for ever (39 of these 200 waits), which is how a session's recorder lost its SIGTERM. A watchdog
     publishes on the topic to end a wait that hung, so that the test fails instead of hanging."""
     import random
     import threading
