@@ -161,7 +161,8 @@ def _rows_compute(rows: list, train: bool) -> dict:
     return {"rows": out}
 
 
-def _table(result: dict, names: dict, paper: dict, intro: str) -> str:
+def _table(result: dict, names: dict, paper: dict, intro: str, caveat: str) -> str:
+    """The rows beside the paper's, how each cell was made, and where ours misses (``caveat``: what a miss means here)."""
     lines = [intro + " The paper's value below ours. **Bold**: at or above the paper's success.", "",
              "| | " + " | ".join(TASKS) + " |", "|---|" + "---|" * len(TASKS)]
     misses, absent = [], []
@@ -194,8 +195,7 @@ def _table(result: dict, names: dict, paper: dict, intro: str) -> str:
                 lines.append(f"- {name}, {task}: {c['cell_steps']:,} cell steps, {c['wall_clock_s']:.0f} s of training; "
                              f"`{c['command']}`")
     lines += ["", "Where ours misses the paper's: " + ("; ".join(misses) if misses else "nowhere among the cells trained") + ".",
-              "A baseline's miss means our version of it is weaker than the paper's own, so that cell's comparison is "
-              "not yet a fair one; the budgets in the commands above are below the paper's 5M steps."]
+              caveat]
     if absent:
         lines.append(f"Not trained yet: {', '.join(absent)} (`python bench/paper.py --only ENTRY --train` ships the "
                      "missing cells of the rows this project trains with the budgets in `bench/paper.py`'s PLAN).")
@@ -204,12 +204,16 @@ def _table(result: dict, names: dict, paper: dict, intro: str) -> str:
 
 def _table2_render(result: dict, out: Path) -> str:
     return _table(result, METHOD_NAMES, PAPER_TABLE2, "Table 2: success ± SE (mean completion steps of the successful "
-                  "episodes), 200 fresh-seed episodes per cell in the SAPIEN twin, 1D plate.")
+                  "episodes), 200 fresh-seed episodes per cell in the SAPIEN twin, 1D plate.",
+                  "A baseline's miss means our version of it is weaker than the paper's own, so that cell's comparison is "
+                  "not yet a fair one; the budgets in the commands above are below the paper's 5M steps.")
 
 
 def _table3_render(result: dict, out: Path) -> str:
     return _table(result, TABLE3_NAMES, PAPER_TABLE3, "Table 3: adaptive PPO trained and evaluated in each scenario; "
-                  "success ± SE (mean completion steps), 200 fresh-seed episodes per cell in the SAPIEN twin.")
+                  "success ± SE (mean completion steps), 200 fresh-seed episodes per cell in the SAPIEN twin.",
+                  "Each miss is adaptive PPO's own, not a baseline's: `docs/learning.md` says what it is and what was "
+                  "tried.")
 
 
 def _fig10_render(result: dict, out: Path) -> str:
