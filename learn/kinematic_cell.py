@@ -19,7 +19,7 @@ from planning import zu3
 from planning.kinematics import fk_frames, ik_nearest_batch, tcp_to_flange
 from twin import distance
 from twin.obstacle import OBSTACLE_SHAPES, rail_position, sample_motion
-from twin.robot import FINGER_BASE_Z, part_boxes
+from twin.robot import link_frames, part_boxes
 from planning.stages import GRASP_TASKS, Stage, next_stage
 from twin.tasks import (BICYL_HALF_HEIGHT, CUBE_HALF, FINGERTIP_BELOW_TCP, TARGET_REGION, ButtonPress, CubePush,
                         DrawerOpen, LightSwitch)
@@ -61,14 +61,14 @@ class KinematicCell:
     """N kinematic cells of one task; ``reset(rows, seeds)`` and ``step(rows, tcp_goals, gripper_open)``."""
 
     def __init__(self, task: str, n: int, obstacle: str | None = "plate", motion: str = "1d",
-                 distance_noise: float = 0.0, robot_vertices: int = 6, obstacle_vertices: int = 9) -> None:
+                 distance_noise: float = 0.0, robot_vertices: int | None = None, obstacle_vertices: int = 9) -> None:
         self.task, self.n, self.motion = task, n, motion
         self.grasp_task = task in GRASP_TASKS
         self.obstacle = obstacle
         self.half = np.asarray(OBSTACLE_SHAPES[obstacle]) / 2 if obstacle else None
         self.noise = distance_noise
         self.obstacle_vertices = obstacle_vertices
-        self.key_points = distance.robot_key_points(robot_vertices)
+        self.key_points = distance.robot_key_points(distance.robot_vertices(motion, robot_vertices))
         # One (link, box pose in link) entry per collision box of the distal links.
         self._box_parts, halves = [], []
         for name in ("link_1", "link_2", "link_3", "link_4", "link_5", "link_6", "gripper_base", "finger_left",
@@ -145,7 +145,7 @@ class KinematicCell:
 
     def _sample_motion(self, i: int, rng: np.random.Generator) -> None:
         """The twin's own draw (``twin.obstacle.sample_motion``), so a seed gives both cells one world."""
-        m = sample_motion(self.motion, rng)
+        m = sample_motion(self.motion, rng, self.obstacle)
         self.start[i], self.vel[i], self.low[i], self.high[i] = m.start, m.velocity, m.low, m.high
 
     # -- geometry of the fixtures -------------------------------------------------------------
@@ -270,22 +270,9 @@ class KinematicCell:
                                        self.t[idx, None])
         return pose
 
-    @staticmethod
-    def _link_frames(frames: np.ndarray, finger: np.ndarray) -> dict[str, np.ndarray]:
-        """World frames of the distal links, the fingers opened by ``finger`` each."""
-        gripper = frames[:, 5]
-        out = {f"link_{k + 1}": frames[:, k] for k in range(6)}
-        out["gripper_base"] = gripper
-        for name, sign in (("finger_left", 1.0), ("finger_right", -1.0)):
-            f = gripper.copy()
-            f[:, :3, 3] += gripper[:, :3, :3] @ np.array([0, 0, FINGER_BASE_Z]) + \
-                gripper[:, :3, 0] * (sign * finger)[:, None]
-            out[name] = f
-        return out
-
     def _collides(self, idx: np.ndarray, frames: np.ndarray) -> np.ndarray:
         """Any robot link box intersecting the obstacle box, all cells and boxes in one test."""
-        links = self._link_frames(frames, self.finger[idx])
+        links = link_frames(frames, self.finger[idx])
         poses = np.concatenate([links[name] @ local for name, local, _ in self._box_parts], axis=0)
         halves = np.repeat(self._box_halves, len(idx), axis=0)
         k = len(self._box_parts)
@@ -312,7 +299,7 @@ class KinematicCell:
             tcp[:, :3, 3] += tcp[:, :3, 2] * zu3.TCP_OFFSET
             grasp = _down_poses(self.grasp_position()[idx], self.grasp_yaw()[idx])
             if self.obstacle is not None:
-                links = self._link_frames(frames, self.finger[idx])
+                links = link_frames(frames, self.finger[idx])
                 pts = np.stack([links[l][:, :3, :3] @ np.asarray(p) + links[l][:, :3, 3] for l, p in self.key_points],
                                axis=1)
                 obstacle = self._obstacle_poses(idx)

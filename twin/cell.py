@@ -52,14 +52,15 @@ def ensure_vulkan_icd() -> None:
 
 @dataclass(frozen=True)
 class CellConfig:
-    """What a cell is made of. Defaults are the paper's cell: 1D plate, 6 and 9 key vertices, 20 Hz control."""
+    """What a cell is made of. Defaults are the paper's cell: 1D plate, 6 and 9 key vertices, 20 Hz control.
+    ``robot_vertices`` None: the motion's (``twin.distance.ROBOT_VERTICES``)."""
 
     task: str = "pick_place"
     obstacle: str | None = "plate"  # None: no obstacle in the cell
     motion: str = "1d"
     physics_hz: int = 240
     control_hz: int = zu3.CONTROL_HZ
-    robot_vertices: int = 6
+    robot_vertices: int | None = None
     obstacle_vertices: int = 9
     distance_noise: float = 0.0  # D_n: standard deviation of the Gaussian noise on D_ro, metres
     exact_distance: bool = True  # also compute the exact box-box distance (about 0.7 ms a step)
@@ -74,6 +75,7 @@ class CellConfig:
             raise ConfigError(f"physics_hz ({self.physics_hz}) must be a positive multiple of control_hz ({self.control_hz})")
         if self.width < 16 or self.height < 16:
             raise ConfigError(f"image size must be at least 16x16, got {self.width}x{self.height}")
+        object.__setattr__(self, "robot_vertices", distance.robot_vertices(self.motion, self.robot_vertices))
         distance.robot_key_points(self.robot_vertices)
         distance.obstacle_key_vertices(np.eye(4), np.ones(3), self.obstacle_vertices)
 
@@ -273,7 +275,7 @@ class Cell:
         self.seed = int(seed)
         rng = np.random.default_rng(seed)
         self.task.reset(rng)
-        self.motion = sample_motion(self.config.motion, rng) if self.obstacle is not None else None
+        self.motion = sample_motion(self.config.motion, rng, self.config.obstacle) if self.obstacle is not None else None
         self._rng = np.random.default_rng(rng.integers(2**63))  # D_n noise stream
         q = np.concatenate([zu3.HOME_Q, [zu3.FINGER_TRAVEL, zu3.FINGER_TRAVEL]])
         self.robot.set_qpos(q)

@@ -1,7 +1,7 @@
 """Robot-obstacle distance: the paper's vertex-based D_ro and an exact box-box distance to compare with.
 
-D_ro (paper §3.3.2) is the minimum distance between a few key vertices on the robot's sixth joint and
-end effector and a grid of vertices on the obstacle's upper surface, plus optional Gaussian noise D_n
+D_ro (paper §3.3.2) is the minimum distance between a few key vertices on the robot (the sixth joint and
+end effector; on the arm too where the obstacle's rail reaches it) and a grid of vertices on the obstacle's upper surface, plus optional Gaussian noise D_n
 that stands for the error of such sparse vertices. The exact distance is between the robot's collision
 boxes and the obstacle box (separating-axis overlap test, then vertex-box and edge-edge distances).
 """
@@ -12,11 +12,13 @@ import math
 
 import numpy as np
 
-from twincell.errors import ConfigError
+from twincell.errors import ConfigError, UnknownNameError
 
 __all__ = [
     "ROBOT_KEY_POINTS",
+    "ROBOT_VERTICES",
     "robot_key_points",
+    "robot_vertices",
     "obstacle_key_vertices",
     "vertex_distance",
     "box_box_distance",
@@ -37,13 +39,38 @@ ROBOT_KEY_POINTS: tuple[tuple[str, tuple[float, float, float]], ...] = (
     ("gripper_base", (0.045, 0.0, 0.0)),
     ("gripper_base", (-0.045, 0.0, 0.0)),
     ("link_5", (0.0, 0.055, 0.0)),
+    # the arm: wrist 1, the forearm (elbow to wrist), the upper arm
+    ("link_4", (0.0, 0.0, 0.0)),
+    ("link_4", (0.0, -0.06, 0.0)),
+    ("link_3", (0.2, 0.0, -0.115)),
+    ("link_3", (0.114, 0.0, -0.115)),
+    ("link_3", (0.03, 0.0, -0.115)),
+    ("link_3", (0.0, 0.0, -0.07)),
+    ("link_2", (0.248, 0.0, 0.0)),
+    ("link_2", (0.124, 0.0, 0.0)),
 )
+
+# The robot's key vertices by the obstacle's motion: on the parts its rail can reach (the paper's "prone to
+# collision"). The 1D rail runs at 18 cm over x = 0.40 m, where only the sixth joint and the gripper meet it:
+# the paper's six. The 2D rail also runs to x = 0.25 m, beside the upper arm, and the 3D one climbs to 38 cm,
+# the forearm's height; there the paper's six are blind to most collisions (docs/learning.md, Table 3), so D_ro
+# also watches the arm.
+ROBOT_VERTICES = {"1d": 6, "2d": 20, "3d": 20}
 
 
 def robot_key_points(n: int) -> tuple[tuple[str, tuple[float, float, float]], ...]:
     if not 1 <= n <= len(ROBOT_KEY_POINTS):
         raise ConfigError(f"robot key vertices must be between 1 and {len(ROBOT_KEY_POINTS)}, got {n}")
     return ROBOT_KEY_POINTS[:n]
+
+
+def robot_vertices(motion: str, n: int | None = None) -> int:
+    """``n``, or where it is None the number of key vertices for the obstacle's ``motion`` (``ROBOT_VERTICES``)."""
+    if n is not None:
+        return n
+    if motion not in ROBOT_VERTICES:
+        raise UnknownNameError("motion", motion, ROBOT_VERTICES)
+    return ROBOT_VERTICES[motion]
 
 
 def obstacle_key_vertices(pose: np.ndarray, half: np.ndarray, n: int) -> np.ndarray:

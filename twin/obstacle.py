@@ -10,10 +10,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from twincell.errors import UnknownNameError
+from twincell.errors import ConfigError, UnknownNameError
 
 __all__ = ["OBSTACLE_SHAPES", "MOTIONS", "ObstacleMotion", "LoggedPath", "obstacle_half_extents", "sample_motion",
-           "rail_position", "rail_bounds", "RAIL"]
+           "rail_position", "rail_bounds", "home_clearance", "RAIL", "START_CLEARANCE"]
 
 # Full extents (x, y, z) in metres: the paper's PLA plate and its two variants.
 OBSTACLE_SHAPES: dict[str, tuple[float, float, float]] = {
@@ -31,6 +31,8 @@ RAIL = {
     "z": (0.18, 0.18, 0.38),
 }
 SPEED_RANGE = (0.05, 0.10)  # m/s
+START_CLEARANCE = 0.10  # m between the obstacle's start and the arm at home (``sample_motion``)
+_MAX_DRAWS = 1000
 _AXES = {"1d": ("y",), "2d": ("x", "y"), "3d": ("x", "y", "z")}
 
 
@@ -145,11 +147,33 @@ def rail_position(start: np.ndarray, velocity: np.ndarray, low: np.ndarray, high
     return np.where(moving, low + folded, start)
 
 
-def sample_motion(motion: str, rng: np.random.Generator) -> ObstacleMotion:
-    """Random start and 5-10 cm/s speed for one episode, drawn from the episode's generator."""
+def home_clearance(position: np.ndarray, shape: str) -> float:
+    """The distance (m) between an obstacle of ``shape`` centred at ``position`` and the arm at home."""
+    from twin.distance import box_box_distance
+    from twin.robot import home_boxes
+
+    poses, halves = home_boxes()
+    obstacle = np.tile(np.eye(4), (len(poses), 1, 1))
+    obstacle[:, :3, 3] = position
+    half = np.tile(obstacle_half_extents(shape), (len(poses), 1))
+    return float(box_box_distance(poses, halves, obstacle, half).min())
+
+
+def sample_motion(motion: str, rng: np.random.Generator, shape: str = "plate") -> ObstacleMotion:
+    """Random start and 5-10 cm/s speed for one episode, drawn from the episode's generator. A start closer to
+    the arm at home than START_CLEARANCE is drawn again. The 1D and 2D rails never start the plate or the bar
+    that close (10.8 cm at least; the large plate's 2D rail, 2.6% of its starts); on the 3D rail, which
+    crosses the gripper's height, a quarter of the starts would have the plate within 10 cm of the arm and a
+    tenth within 5 cm before the arm has moved: a collision no planner can avoid, not a test of one."""
     low, high = rail_bounds(motion)
     axes = _AXES[motion]
-    start = [float(rng.uniform(lo, hi)) if name in axes else lo for name, lo, hi in zip("xyz", low, high)]
+    for _ in range(_MAX_DRAWS):
+        start = [float(rng.uniform(lo, hi)) if name in axes else lo for name, lo, hi in zip("xyz", low, high)]
+        if home_clearance(np.asarray(start), shape) >= START_CLEARANCE:
+            break
+    else:
+        raise ConfigError(f"no start on the {motion} rail is {START_CLEARANCE} m clear of the arm at home in "
+                          f"{_MAX_DRAWS} draws: the rail (twin.obstacle.RAIL) must leave room beside the arm")
     direction = rng.normal(size=len(axes))
     direction /= np.linalg.norm(direction)
     speed = float(rng.uniform(*SPEED_RANGE))

@@ -20,7 +20,8 @@ import numpy as np
 from planning import zu3
 from planning.transforms import rpy_to_matrix
 
-__all__ = ["Part", "LINK_PARTS", "FINGER_JOINTS", "ARM_LINKS", "robot_urdf", "write_urdf", "part_boxes"]
+__all__ = ["Part", "LINK_PARTS", "FINGER_JOINTS", "ARM_LINKS", "robot_urdf", "write_urdf", "part_boxes", "link_frames",
+           "home_boxes"]
 
 _H = math.pi / 2
 
@@ -161,3 +162,35 @@ def part_boxes(link: str) -> tuple[np.ndarray, np.ndarray]:
     poses.setflags(write=False)
     half.setflags(write=False)
     return poses, half
+
+
+def link_frames(frames: np.ndarray, finger: np.ndarray) -> dict[str, np.ndarray]:
+    """World frames of the moving links from ``planning.kinematics.fk_frames`` (N, 6, 4, 4), the fingers
+    opened by ``finger`` (N,) metres each: what the collision boxes of ``part_boxes`` hang on."""
+    gripper = frames[:, 5]
+    out = {f"link_{k + 1}": frames[:, k] for k in range(6)}
+    out["gripper_base"] = gripper
+    for name, sign in (("finger_left", 1.0), ("finger_right", -1.0)):
+        f = gripper.copy()
+        f[:, :3, 3] += gripper[:, :3, :3] @ np.array([0, 0, FINGER_BASE_Z]) + \
+            gripper[:, :3, 0] * (sign * finger)[:, None]
+        out[name] = f
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def home_boxes() -> tuple[np.ndarray, np.ndarray]:
+    """The arm's collision boxes at home (``zu3.HOME_Q``, gripper open) in the world frame: (k, 4, 4) poses and
+    (k, 3) half extents (read-only), for checking that an episode's obstacle starts clear of the arm."""
+    from planning.kinematics import fk_frames
+
+    links = link_frames(fk_frames(zu3.HOME_Q)[None], np.array([zu3.FINGER_TRAVEL]))
+    poses, halves = [], []
+    for name in (*ARM_LINKS, "gripper_base", "finger_left", "finger_right"):
+        local, half = part_boxes(name)
+        poses.append(links[name][0] @ local)
+        halves.append(half)
+    poses, halves = np.concatenate(poses), np.concatenate(halves)
+    poses.setflags(write=False)
+    halves.setflags(write=False)
+    return poses, halves

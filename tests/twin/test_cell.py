@@ -84,6 +84,48 @@ def test_obstacle_five_cm_away_gives_d_ro_of_five_cm():
     assert state.d_ro_exact <= state.d_ro + 1e-9  # sparse vertices never under-estimate
 
 
+def test_on_the_3d_rail_d_ro_watches_the_forearm_where_the_paper_six_are_blind():
+    # The plate about 6 cm over the forearm and 30 cm from the wrist and the gripper: the 3D rail's height reaches
+    # the forearm of an arm reaching for the table, and D_ro must see it there, or the switch to the policy never
+    # comes.
+    cells = {n: Cell(CellConfig(motion="3d", robot_vertices=n)) for n in (6, None)}
+    assert cells[None].config.robot_vertices == 20 and Cell(CellConfig()).config.robot_vertices == 6
+    d_ro = {}
+    for n, cell in cells.items():
+        state = cell.reset(0)
+        forearm = cell.link_poses()["link_3"] @ np.array([0.114, 0.0, -0.115, 1.0])
+        _freeze_obstacle_at(cell, forearm[:3] + np.array([-0.05, 0.025, 0.125]))
+        state = cell.step(state.qpos, True)
+        assert not state.collided
+        d_ro[n] = state.d_ro
+    assert d_ro[None] < 0.12 and d_ro[6] > 0.25
+
+
+def test_an_episode_starts_its_obstacle_clear_of_the_arm_and_the_1d_2d_worlds_are_the_first_draw():
+    from learn.kinematic_cell import KinematicCell
+    from twin.obstacle import START_CLEARANCE, home_clearance
+
+    redrawn = 0
+    for seed in range(300):
+        for motion in ("1d", "2d", "3d"):
+            m = sample_motion(motion, np.random.default_rng(seed), "plate")
+            assert home_clearance(np.asarray(m.start), "plate") >= START_CLEARANCE
+            rng = np.random.default_rng(seed)  # the first draw, as sample_motion makes it
+            first = tuple(float(rng.uniform(lo, hi)) if hi > lo else lo for lo, hi in zip(m.low, m.high))
+            if motion != "3d":  # never redrawn: the 1D and 2D worlds are those they always were
+                assert m.start == first
+            redrawn += motion == "3d" and m.start != first
+    assert 40 < redrawn < 120  # about a quarter of the 3D starts were too close to the arm
+    # Both cells draw the same world from a seed, and in the twin D_ro at the start is that clear too.
+    kin = KinematicCell("button_press", 20, motion="3d")
+    kin.reset(np.ones(20, bool), np.arange(20))
+    twin = Cell(CellConfig(task="button_press", motion="3d"))
+    for seed in range(20):
+        twin.reset(seed)
+        assert np.allclose(twin.motion.start, kin.start[seed]) and np.allclose(twin.motion.velocity, kin.vel[seed])
+        assert twin.state().d_ro >= START_CLEARANCE
+
+
 def test_distance_noise_is_gaussian_with_configured_sigma():
     noisy, exact = Cell(CellConfig(distance_noise=0.01)), Cell(CellConfig())
     sn, se = noisy.reset(5), exact.reset(5)
