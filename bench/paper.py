@@ -11,6 +11,9 @@ reads, such as the shipped policies' manifests), ``compute`` (the expensive part
 Its result is cached in ``docs/paper/NAME.json`` with the hash of its inputs, the revision and the date, so a rerun
 redoes only what changed; a cached result whose inputs have since changed is still shown, marked stale.
 
+The grids (Fig. 11, the training seeds) train one run per cell, each cached in ``docs/paper/cells/`` as it ends; without
+``--train`` a grid shows the cells done so far and names the rest.
+
 Table 2's cells come from the shipped policies' manifests: each is the 200-episode twin evaluation that
 ``python -m learn.ship`` ran when it shipped the policy (its training command is in the same entry).
 """
@@ -416,12 +419,26 @@ def _fig11_cells() -> dict[str, tuple[list[str], list[str]]]:
     return cells
 
 
+def _cell_done(stages: list[list[str]], evaluate: list[str]) -> bool:
+    return (CACHE / CELLS / f"{_cell_hash(stages, evaluate)}.json").is_file()
+
+
 def _grid_inputs(cells: dict) -> dict:
-    return {"cells": {k: _cell_hash(*v) for k, v in cells.items()}}
+    # Which cells are done is an input: a grid shown part-trained goes stale as more of its cells are trained.
+    return {"cells": {k: _cell_hash(*v) for k, v in cells.items()}, "done": sorted(k for k, v in cells.items()
+                                                                                  if _cell_done(*v))}
 
 
-def _grid_compute(cells: dict) -> dict:
-    return {"cells": {k: train_eval_cell(*v) for k, v in cells.items()}}
+def _grid_compute(cells: dict, train: bool) -> dict:
+    """The grid's cells: with ``train`` every one (training those not done, hours), else the done ones only."""
+    return {"cells": {k: train_eval_cell(*v) for k, v in cells.items() if train or _cell_done(*v)}}
+
+
+def _missing(result: dict, cells: dict) -> list[str]:
+    missing = [k for k in cells if k not in result["cells"]]
+    return [] if not missing else [
+        "", f"Not trained yet ({len(missing)} of {len(cells)} cells): {', '.join(missing)}; "
+            "`python bench/paper.py --only ENTRY --train` trains them (each cell is cached as it ends)."]
 
 
 def _fig11_render(result: dict, out: Path) -> str:
@@ -452,11 +469,12 @@ def _fig11_render(result: dict, out: Path) -> str:
     budgets = ", ".join(f"{METHOD_NAMES[m].split(' (')[0]} {n:,}" for m, n in FIG11_STEPS.items())
     return "\n".join([f"![Fig. 11]({_relative(png)})", "",
                       f"pick_place, {FIG11_EPISODES} twin episodes a cell, trained in the kinematic cell only, seed 0; "
-                      f"budgets (cell steps): {budgets}. The paper trained 5M steps a cell.", "", *lines])
+                      f"budgets (cell steps): {budgets}. The paper trained 5M steps a cell.", "", *lines,
+                      *_missing(result, _fig11_cells())])
 
 
 register("fig11", "Fig. 11: pick_place success across the reward factor α", lambda: _grid_inputs(_fig11_cells()),
-         lambda inputs, train=False: _grid_compute(_fig11_cells()), _fig11_render)
+         lambda inputs, train=False: _grid_compute(_fig11_cells(), train), _fig11_render)
 
 
 # Seeds: adaptive PPO retrained by each task's manifest command with 4 more training seeds (the shipped one is seed 0),
@@ -498,11 +516,11 @@ def _seeds_render(result: dict, out: Path) -> str:
                      f" | {_pct(mean)} | {_pct(min(draws) if draws else None)} | {_pct(max(draws) if draws else None)} "
                      f"| {paper:.1%} |")
     lines += ["", "Where the mean over seeds falls short of the paper: " + (", ".join(short) if short else "nowhere") + "."]
-    return "\n".join(lines)
+    return "\n".join(lines + _missing(result, _seed_cells()))
 
 
 register("seeds", "Seed variance: adaptive PPO over 5 training seeds", lambda: _grid_inputs(_seed_cells()),
-         lambda inputs, train=False: _grid_compute(_seed_cells()), _seeds_render)
+         lambda inputs, train=False: _grid_compute(_seed_cells(), train), _seeds_render)
 
 
 # -- Table 4: closed loop with perception in the loop ---------------------------------------------------------------
@@ -640,7 +658,8 @@ def main() -> int:
     p.add_argument("--only", action="append", choices=tuple(ENTRIES), help="recompute this entry (repeatable)")
     p.add_argument("--render", action="store_true", help="write the page from the cached results only")
     p.add_argument("--train", action="store_true",
-                   help="ship the missing cells of the tables' rows first (python -m learn.ship with PLAN's budgets)")
+                   help="ship the missing cells of the tables' rows first (python -m learn.ship with PLAN's budgets), "
+                        "and train the grids' (Fig. 11, seeds) cells not done yet; without it a grid shows its done cells")
     p.add_argument("--list", action="store_true", help="the entries and their cache state")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()

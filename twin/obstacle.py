@@ -159,9 +159,9 @@ def home_clearance(position: np.ndarray, shape: str) -> float:
     return float(box_box_distance(poses, halves, obstacle, half).min())
 
 
-def sample_motion(motion: str, rng: np.random.Generator, shape: str = "plate") -> ObstacleMotion:
+def sample_motion(motion: str, rng: np.random.Generator, shape: str | None = "plate") -> ObstacleMotion:
     """Random start and 5-10 cm/s speed for one episode, drawn from the episode's generator. A start closer to
-    the arm at home than START_CLEARANCE is drawn again. The 1D and 2D rails never start the plate or the bar
+    the arm at home than START_CLEARANCE is drawn again (``shape`` None: no obstacle, nothing to keep clear). The 1D and 2D rails never start the plate or the bar
     that close (10.8 cm at least; the large plate's 2D rail, 2.6% of its starts); on the 3D rail, which
     crosses the gripper's height, a quarter of the starts would have the plate within 10 cm of the arm and a
     tenth within 5 cm before the arm has moved: a collision no planner can avoid, not a test of one."""
@@ -169,7 +169,7 @@ def sample_motion(motion: str, rng: np.random.Generator, shape: str = "plate") -
     axes = _AXES[motion]
     for _ in range(_MAX_DRAWS):
         start = [float(rng.uniform(lo, hi)) if name in axes else lo for name, lo, hi in zip("xyz", low, high)]
-        if home_clearance(np.asarray(start), shape) >= START_CLEARANCE:
+        if shape is None or home_clearance(np.asarray(start), shape) >= START_CLEARANCE:
             break
     else:
         raise ConfigError(f"no start on the {motion} rail is {START_CLEARANCE} m clear of the arm at home in "

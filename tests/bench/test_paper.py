@@ -92,3 +92,20 @@ def test_a_training_cell_runs_its_stages_in_order_and_is_cached_by_its_commands(
     cells = paper._seed_cells()
     assert len(cells) == 5 * len(paper.SEEDS) and len(cells["pick_place@1"][0]) == 2 and len(cells["cube_push@4"][0]) == 1
     assert all(c[1][-1] == "200" for c in cells.values())
+
+
+def test_a_grid_without_train_shows_its_done_cells_and_goes_stale_as_more_are_done(paper, monkeypatch):
+    """Without --train a grid computes nothing: it shows the cells cached so far and names the rest; each cell that is
+    done later changes the grid's inputs, so the page marks the part-shown grid stale."""
+    stage, evaluate = ["train", "--task", "cube_push", "--steps", "10"], ["eval", "--task", "cube_push"]
+    cells = {"a": ([stage + ["--seed", "1"]], evaluate), "b": ([stage + ["--seed", "2"]], evaluate)}
+    monkeypatch.setattr(paper, "train_eval_cell", lambda *cell: pytest.fail("a grid without --train trained a cell"))
+    empty = paper._grid_inputs(cells)
+    assert paper._grid_compute(cells, train=False) == {"cells": {}}
+    path = paper.CACHE / paper.CELLS / f"{paper._cell_hash(*cells['a'])}.json"
+    path.parent.mkdir(parents=True)
+    path.write_text('{"evaluation": {"success_rate": 0.9}}')
+    monkeypatch.setattr(paper, "train_eval_cell", lambda *cell: {"evaluation": {"success_rate": 0.9}})
+    result = paper._grid_compute(cells, train=False)
+    assert list(result["cells"]) == ["a"] and paper._grid_inputs(cells) != empty
+    assert "Not trained yet (1 of 2 cells): b" in "\n".join(paper._missing(result, cells))
