@@ -525,7 +525,11 @@ register("seeds", "Seed variance: adaptive PPO over 5 training seeds", lambda: _
 
 # -- Table 4: closed loop with perception in the loop ---------------------------------------------------------------
 def _table4_inputs() -> dict:
+    from twin.distance import ROBOT_VERTICES
+
+    # The robot's key vertices per motion are an input: a 2D session's D_ro (when the policy takes over) rests on them.
     return {"manifest": _sha(_manifest_path("adaptive_ppo")), "episodes": 30, "motions": ["1d", "2d"], "seed": 0,
+            "robot_vertices": {m: ROBOT_VERTICES[m] for m in ("1d", "2d")},
             "command": "python bench/bench_closed_loop.py --episodes 30 --motions 1d 2d"}
 
 
