@@ -87,6 +87,9 @@ PLAN = {  # (method, scenario) -> task (or "default") -> learn.ship arguments
     ("improved_sac", None): {"default": ["--kinematic-steps", "1000000", "--twin-steps", "0"]},
     ("improved_ppo", None): {"default": ["--kinematic-steps", "2000000", "--twin-steps", "0"]},
     **{("adaptive_ppo", scenario): _ADAPTIVE for scenario in TABLE3_NAMES},
+    # The 3D policies ship at 1,000,000 steps (the paper finds 3D slower to converge; ours settles by about 100,000 but
+    # swings between 73% and 88% training success after; 300,000 with the arm's key vertices was not measured).
+    ("adaptive_ppo", "plate_3d"): {**_ADAPTIVE, "default": ["--kinematic-steps", "1000000", "--twin-steps", "0"]},
 }
 
 
@@ -384,7 +387,7 @@ def train_eval_cell(stages: list[list[str]], evaluate: list[str]) -> dict:
         commands.append(" ".join(["twincell", *args]))
         policy = run / "policy.policy"
     evaluation = call(evaluate + ["--policy", str(policy)])
-    record = {"train": commands, "eval": " ".join(["twincell", *evaluate]),
+    record = {"train": commands, "eval": " ".join(["twincell", *evaluate]), "revision": _revision(),
               "cell_steps": sum(s["cell_steps"] for s in summaries),
               "wall_clock_s": round(sum(s["wall_clock_s"] for s in summaries), 1),
               "evaluation": {k: evaluation[k] for k in ("episodes", "success_rate", "success_se", "collision_rate",
@@ -508,6 +511,8 @@ def _seeds_render(result: dict, out: Path) -> str:
         values = [result["cells"].get(f"{task}@{k}", {}).get("evaluation", {}).get("success_rate") for k in SEEDS]
         ours = shipped.get(task, {}).get("evaluation", {}).get("success_rate")
         draws = [v for v in [ours, *values] if v is not None]
+        if len(draws) < 1 + len(SEEDS):  # a row's mean, min and max are over all its seeds or not shown
+            draws = []
         mean = sum(draws) / len(draws) if draws else None
         paper = PAPER_TABLE2["adaptive_ppo"][task][0]
         if mean is not None and mean < paper:
@@ -515,7 +520,10 @@ def _seeds_render(result: dict, out: Path) -> str:
         lines.append(f"| {task} | {_pct(ours)} | " + " | ".join(_pct(v) for v in values) +
                      f" | {_pct(mean)} | {_pct(min(draws) if draws else None)} | {_pct(max(draws) if draws else None)} "
                      f"| {paper:.1%} |")
-    lines += ["", "Where the mean over seeds falls short of the paper: " + (", ".join(short) if short else "nowhere") + "."]
+    revisions = sorted({c.get("revision", "not recorded") for c in result["cells"].values()})
+    lines += ["", f"Cells trained at revision {', '.join(revisions)}." if revisions else ""]
+    lines += ["", "Where the mean over seeds falls short of the paper: " + (", ".join(short) if short else "nowhere") +
+              (" (of the tasks whose seeds are all trained)" if len(result["cells"]) < len(_seed_cells()) else "") + "."]
     return "\n".join(lines + _missing(result, _seed_cells()))
 
 
@@ -524,27 +532,54 @@ register("seeds", "Seed variance: adaptive PPO over 5 training seeds", lambda: _
 
 
 # -- Table 4: closed loop with perception in the loop ---------------------------------------------------------------
-def _table4_inputs() -> dict:
+# Each row (a task in a motion: 30 live episodes, minutes) is cached in docs/paper/table4_rows/HASH.json by its own
+# inputs as it ends, so an interrupted run keeps its rows and a change to one motion's cell reruns that motion's rows.
+TABLE4_MOTIONS = ("1d", "2d")
+TABLE4_ROWS = "table4_rows"
+
+
+def _table4_row_inputs(task: str, motion: str) -> dict:
     from twin.distance import ROBOT_VERTICES
 
-    # The robot's key vertices per motion are an input: a 2D session's D_ro (when the policy takes over) rests on them.
-    return {"manifest": _sha(_manifest_path("adaptive_ppo")), "episodes": 30, "motions": ["1d", "2d"], "seed": 0,
-            "robot_vertices": {m: ROBOT_VERTICES[m] for m in ("1d", "2d")},
-            "command": "python bench/bench_closed_loop.py --episodes 30 --motions 1d 2d"}
+    # The robot's key vertices are an input: the session's D_ro (when the policy takes over) rests on them.
+    return {"manifest": _sha(_manifest_path("adaptive_ppo")), "episodes": 30, "seed": 0, "task": task, "motion": motion,
+            "robot_vertices": ROBOT_VERTICES[motion],
+            "command": f"python bench/bench_closed_loop.py --episodes 30 --tasks {task} --motions {motion}"}
+
+
+def _table4_row_path(task: str, motion: str) -> Path:
+    return CACHE / TABLE4_ROWS / f"{_hash(_table4_row_inputs(task, motion))}.json"
+
+
+def _table4_inputs() -> dict:
+    return {"rows": {f"{t} {m}": _hash(_table4_row_inputs(t, m)) for t in TASKS for m in TABLE4_MOTIONS},
+            "done": sorted(f"{t} {m}" for t in TASKS for m in TABLE4_MOTIONS if _table4_row_path(t, m).is_file())}
 
 
 def _table4_compute(inputs: dict, train: bool = False) -> dict:
+    """Every row not cached yet, one live session of 30 episodes each (about an hour for the ten)."""
     import tempfile
 
     sys.path.insert(0, str(ROOT / "bench"))
     from bench_closed_loop import run as closed_loop
 
-    with tempfile.TemporaryDirectory(prefix="paper_table4_") as folder:
-        rows = closed_loop(TASKS, inputs["motions"], inputs["episodes"], inputs["seed"], False, Path(folder),
-                           progress=lambda row: print(f"  {row['task']} {row['motion']}: {row['success']}/{row['episodes']}",
-                                                      file=sys.stderr))
-    return {"rows": [{k: r[k] for k in ("task", "motion", "episodes", "success", "overtime", "collision", "mean_time_s",
-                                        "lost")} for r in rows]}
+    rows = []
+    for task in TASKS:
+        for motion in TABLE4_MOTIONS:
+            path = _table4_row_path(task, motion)
+            if not path.is_file():
+                row_inputs = _table4_row_inputs(task, motion)
+                with tempfile.TemporaryDirectory(prefix="paper_table4_") as folder:
+                    (r,) = closed_loop([task], [motion], row_inputs["episodes"], row_inputs["seed"], False, Path(folder),
+                                       progress=lambda row: print(f"  {row['task']} {row['motion']}: "
+                                                                  f"{row['success']}/{row['episodes']}", file=sys.stderr))
+                row = {k: r[k] for k in ("task", "motion", "episodes", "success", "overtime", "collision",
+                                         "mean_time_s", "lost")}
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_text(json.dumps({"inputs": row_inputs, "revision": _revision(),
+                                            "computed_at": datetime.date.today().isoformat(), "row": row}, indent=1) + "\n")
+            rows.append(json.loads(path.read_text()))
+    return {"rows": [r["row"] for r in rows], "revisions": sorted({r["revision"] for r in rows})}
 
 
 def _table4_render(result: dict, out: Path) -> str:
@@ -565,6 +600,10 @@ def _table4_render(result: dict, out: Path) -> str:
         lines.append(f"| {r['task']} | {r['motion'].upper()} | {success} | {r['overtime']}/{r['episodes']} | "
                      f"{r['collision']}/{r['episodes']} | {r['mean_time_s']} | {p[0]}/30, {p[1]}/30, {p[2]}/30, {p[3]} |")
     lines += ["", "Where ours misses the paper's: " + ("; ".join(misses) if misses else "nowhere") + "."]
+    if result.get("revisions"):
+        lines += ["", f"Rows computed at revision {', '.join(result['revisions'])}, each cached in `docs/paper/"
+                      f"{TABLE4_ROWS}/` by its inputs (the policies' manifest, the episodes and seed, the task and motion, "
+                      "the robot's key vertices)."]
     return "\n".join(lines)
 
 

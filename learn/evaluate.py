@@ -74,7 +74,7 @@ def evaluate(policy_path: str | Path, config: EnvConfig, episodes: int = 200, se
 
 
 def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int = 200, seed: int = 0,
-                       stochastic: bool = True) -> dict:
+                       stochastic: bool = True, collision_checks: int = 1) -> dict:
     """The same episodes (same cell seeds) in the kinematic training cell, all at once: how far the
     twin's result is from what the policy was trained to do."""
     import numpy as np
@@ -92,7 +92,7 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
     seeds = np.array(eval_seeds(seed, episodes))
     spec, p = config.spec, config.planner
     cell = KinematicCell(spec.task, episodes, obstacle=spec.obstacle, motion=spec.motion,
-                         distance_noise=spec.distance_noise)
+                         distance_noise=spec.distance_noise, collision_checks=collision_checks)
     cell.rng = np.random.default_rng(seed)
     cell.reset(np.ones(episodes, bool), seeds)
     controllers = [GeometryController(config.task, p.d_s) for _ in range(episodes)]

@@ -44,14 +44,14 @@ class _WholeVecEnv(VecEnv):
 class FastVecEnv(_WholeVecEnv):
     """``num_envs`` kinematic cells; each agent step runs the policy's cell step and then the geometry
     planner's steps until D_ro is at or below the switch distance again (adaptive mode), counting every
-    cell step."""
+    cell step. ``collision_checks``: ``KinematicCell``'s tests per control step."""
 
-    def __init__(self, config: EnvConfig, num_envs: int = 16, seed: int = 0) -> None:
+    def __init__(self, config: EnvConfig, num_envs: int = 16, seed: int = 0, collision_checks: int = 1) -> None:
         self.config = config
         self.render_mode = None
         spec = config.spec
         self.cell = KinematicCell(spec.task, num_envs, obstacle=spec.obstacle, motion=spec.motion,
-                                  distance_noise=spec.distance_noise)
+                                  distance_noise=spec.distance_noise, collision_checks=collision_checks)
         self.cell.rng = np.random.default_rng(seed + 7919)
         super().__init__(num_envs, spaces.Box(-5.0, 5.0, (OBS_DIM,), np.float32),
                          spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32))
@@ -178,11 +178,11 @@ class FastVecEnv(_WholeVecEnv):
         pass
 
 
-def _shard_worker(remote, config_dict: dict, num_envs: int, seed: int) -> None:
+def _shard_worker(remote, config_dict: dict, num_envs: int, seed: int, collision_checks: int) -> None:
     import torch
 
     torch.set_num_threads(1)
-    env = FastVecEnv(EnvConfig.from_dict(config_dict), num_envs, seed=seed)
+    env = FastVecEnv(EnvConfig.from_dict(config_dict), num_envs, seed=seed, collision_checks=collision_checks)
     while True:
         cmd, data = remote.recv()
         if cmd == "reset":
@@ -199,7 +199,8 @@ class ShardedVecEnv(_WholeVecEnv):
     """Several ``FastVecEnv`` shards in worker processes behind one VecEnv, so that training steps the
     kinematic cells on every core. Shard k is seeded ``seed + 1000 k``."""
 
-    def __init__(self, config: EnvConfig, num_envs: int = 64, shards: int = 2, seed: int = 0) -> None:
+    def __init__(self, config: EnvConfig, num_envs: int = 64, shards: int = 2, seed: int = 0,
+                 collision_checks: int = 1) -> None:
         import multiprocessing as mp
 
         if num_envs % shards:
@@ -210,7 +211,7 @@ class ShardedVecEnv(_WholeVecEnv):
         self._remotes, self._procs = [], []
         for k in range(shards):
             local, remote = ctx.Pipe()
-            proc = ctx.Process(target=_shard_worker, args=(remote, config.to_dict(), self._per, seed + 1000 * k),
+            proc = ctx.Process(target=_shard_worker, args=(remote, config.to_dict(), self._per, seed + 1000 * k, collision_checks),
                                daemon=True)
             proc.start()
             remote.close()

@@ -18,6 +18,7 @@ import numpy as np
 from planning import zu3
 from planning.kinematics import fk_frames, ik_nearest_batch, tcp_to_flange
 from twin import distance
+from twincell.errors import ConfigError
 from twin.obstacle import OBSTACLE_SHAPES, rail_position, sample_motion
 from twin.robot import link_frames, part_boxes
 from planning.stages import GRASP_TASKS, Stage, next_stage
@@ -61,7 +62,12 @@ class KinematicCell:
     """N kinematic cells of one task; ``reset(rows, seeds)`` and ``step(rows, tcp_goals, gripper_open)``."""
 
     def __init__(self, task: str, n: int, obstacle: str | None = "plate", motion: str = "1d",
-                 distance_noise: float = 0.0, robot_vertices: int | None = None, obstacle_vertices: int = 9) -> None:
+                 distance_noise: float = 0.0, robot_vertices: int | None = None, obstacle_vertices: int = 9,
+                 collision_checks: int = 1) -> None:
+        if isinstance(collision_checks, bool) or not isinstance(collision_checks, int) or collision_checks < 1:
+            raise ConfigError(f"collision checks per control step must be a whole number >= 1 (1: at the step's end "
+                              f"only), got {collision_checks!r}")
+        self.collision_checks = collision_checks
         self.task, self.n, self.motion = task, n, motion
         self.grasp_task = task in GRASP_TASKS
         self.obstacle = obstacle
@@ -191,6 +197,7 @@ class KinematicCell:
         idx = np.flatnonzero(rows)
         if len(idx) == 0:
             return
+        q_before, finger_before = self.q[idx], self.finger[idx].copy()
         q, ok = ik_nearest_batch(tcp_to_flange(tcp_goal[idx]), self.q[idx])
         # Joint moves are not speed-limited here: the twin limits them (planning.control.JointMotion).
         self.q[idx] = np.where(ok[:, None], np.clip(q, zu3.LOWER, zu3.UPPER), self.q[idx])
@@ -205,7 +212,13 @@ class KinematicCell:
         self._update_task(idx, tcp)
         self.prev_x[idx] = tcp[:, 0, 3]
         if self.obstacle is not None:
-            self.collided[idx] |= self._collides(idx, frames)
+            hit = self._collides(idx, frames, self.finger[idx], self.t[idx])
+            # The way there too (``collision_checks`` > 1): a link can cross the 3 mm plate between two step ends.
+            for k in range(1, self.collision_checks):
+                s = k / self.collision_checks
+                hit |= self._collides(idx, fk_frames(q_before + (self.q[idx] - q_before) * s),
+                                      finger_before + (self.finger[idx] - finger_before) * s, self.t[idx] - _DT * (1 - s))
+            self.collided[idx] |= hit
 
     def _update_task(self, idx: np.ndarray, tcp: np.ndarray) -> None:
         p = tcp[:, :3, 3]
@@ -264,19 +277,20 @@ class KinematicCell:
         d_gt = np.linalg.norm(p - self.grasp_position()[idx], axis=1)
         self.stage[idx] = next_stage(self.stage[idx], d_gt < 0.003, manipulated, d_gt, self.grasp_task)
 
-    def _obstacle_poses(self, idx: np.ndarray) -> np.ndarray:
+    def _obstacle_poses(self, idx: np.ndarray, t: np.ndarray | None = None) -> np.ndarray:
         pose = np.tile(np.eye(4), (len(idx), 1, 1))
         pose[:, :3, 3] = rail_position(self.start[idx], self.vel[idx], self.low[idx], self.high[idx],
-                                       self.t[idx, None])
+                                       (self.t[idx] if t is None else t)[:, None])
         return pose
 
-    def _collides(self, idx: np.ndarray, frames: np.ndarray) -> np.ndarray:
-        """Any robot link box intersecting the obstacle box, all cells and boxes in one test."""
-        links = link_frames(frames, self.finger[idx])
+    def _collides(self, idx: np.ndarray, frames: np.ndarray, finger: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Any robot link box (the arm in ``frames``, fingers opened by ``finger``) intersecting the obstacle box at
+        time ``t``, all cells and boxes in one test."""
+        links = link_frames(frames, finger)
         poses = np.concatenate([links[name] @ local for name, local, _ in self._box_parts], axis=0)
         halves = np.repeat(self._box_halves, len(idx), axis=0)
         k = len(self._box_parts)
-        obstacle = np.tile(self._obstacle_poses(idx), (k, 1, 1))
+        obstacle = np.tile(self._obstacle_poses(idx, t), (k, 1, 1))
         hit = distance.box_box_overlap(poses, halves, obstacle, np.tile(self.half, (len(poses), 1)))
         return hit.reshape(k, len(idx)).any(axis=0)
 

@@ -275,7 +275,7 @@ class Cell:
         self.seed = int(seed)
         rng = np.random.default_rng(seed)
         self.task.reset(rng)
-        self.motion = sample_motion(self.config.motion, rng, self.config.obstacle) if self.obstacle is not None else None
+        self.motion = None if self.obstacle is None else sample_motion(self.config.motion, rng, self.config.obstacle)
         self._rng = np.random.default_rng(rng.integers(2**63))  # D_n noise stream
         q = np.concatenate([zu3.HOME_Q, [zu3.FINGER_TRAVEL, zu3.FINGER_TRAVEL]])
         self.robot.set_qpos(q)

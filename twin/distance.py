@@ -1,9 +1,10 @@
 """Robot-obstacle distance: the paper's vertex-based D_ro and an exact box-box distance to compare with.
 
 D_ro (paper §3.3.2) is the minimum distance between a few key vertices on the robot (the sixth joint and
-end effector; on the arm too where the obstacle's rail reaches it) and a grid of vertices on the obstacle's upper surface, plus optional Gaussian noise D_n
-that stands for the error of such sparse vertices. The exact distance is between the robot's collision
-boxes and the obstacle box (separating-axis overlap test, then vertex-box and edge-edge distances).
+end effector; the arm too where the obstacle's rail reaches it) and a grid of vertices on the obstacle's
+upper surface, plus optional Gaussian noise D_n that stands for the error of such sparse vertices. The
+exact distance is between the robot's collision boxes and the obstacle box (separating-axis overlap test,
+then vertex-box and edge-edge distances).
 """
 
 from __future__ import annotations

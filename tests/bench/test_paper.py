@@ -109,3 +109,27 @@ def test_a_grid_without_train_shows_its_done_cells_and_goes_stale_as_more_are_do
     result = paper._grid_compute(cells, train=False)
     assert list(result["cells"]) == ["a"] and paper._grid_inputs(cells) != empty
     assert "Not trained yet (1 of 2 cells): b" in "\n".join(paper._missing(result, cells))
+
+
+def test_table4_caches_each_row_and_a_motion_change_reruns_only_that_motion(paper, monkeypatch):
+    """Rows are cached one by one as they end (an interrupted run keeps them); changing the 2D cell's key vertices
+    reruns the five 2D rows and none of the 1D ones."""
+    import types
+
+    calls = []
+
+    def closed_loop(tasks, motions, episodes, seed, ground_truth, folder, progress):
+        calls.append((tasks[0], motions[0]))
+        return [{"task": tasks[0], "motion": motions[0], "episodes": episodes, "success": 29, "overtime": 1,
+                 "collision": 0, "mean_time_s": 9.0, "lost": 0}]
+
+    monkeypatch.setitem(sys.modules, "bench_closed_loop", types.SimpleNamespace(run=closed_loop))
+    first = paper._table4_compute(paper._table4_inputs())
+    assert len(calls) == 10 and len(first["rows"]) == 10 and first["rows"][0]["success"] == 29
+    assert len(paper._table4_inputs()["done"]) == 10
+    assert paper._table4_compute(paper._table4_inputs()) == first and len(calls) == 10  # all from the cache
+    from twin import distance
+
+    monkeypatch.setitem(distance.ROBOT_VERTICES, "2d", 12)
+    paper._table4_compute(paper._table4_inputs())
+    assert sorted(calls[10:]) == sorted((t, "2d") for t in paper.TASKS)

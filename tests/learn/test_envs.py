@@ -153,6 +153,28 @@ def test_kinematic_cube_gone_past_its_goal_is_pushed_back_from_its_near_face():
     assert np.all(np.abs(cell.target[cell.success, 0] - goal_centre[cell.success]) < 0.02)
 
 
+def test_collision_checks_along_the_step_see_a_gripper_pass_through_the_plate():
+    """A 24 cm sideways step takes the gripper through a still plate at its height and out the other side: tested
+    at the step's end only, the crossing goes unseen (the twin's contacts would see it); four tests along the way
+    see it. Both cells agree on the two ends, which are clear."""
+    from planning.transforms import down_pose
+    from twincell.errors import ConfigError
+
+    seen = {}
+    for checks in (1, 4):
+        cell = KinematicCell("button_press", 1, collision_checks=checks)
+        cell.reset(np.ones(1, bool), np.zeros(1, int))
+        cell.start[0] = cell.low[0] = cell.high[0] = (0.35, 0.0, 0.15)  # the plate stands still at the TCP's height
+        cell.vel[0] = 0.0
+        for y in (-0.12, 0.12):
+            cell.step(np.ones(1, bool), down_pose(np.array([0.35, y, 0.15]))[None], np.ones(1, bool))
+            assert abs(cell.observe().tcp_pose[0, 1, 3] - y) < 1e-6 and cell.observe().d_ro[0] > 0.05
+        seen[checks] = bool(cell.observe().collided[0])
+    assert seen == {1: False, 4: True}
+    with pytest.raises(ConfigError, match="collision checks"):
+        KinematicCell("button_press", 1, collision_checks=0)
+
+
 def test_fast_vec_env_counts_cell_steps_and_reports_outcomes():
     env = FastVecEnv(EnvConfig(spec=CellSpec(task="drawer_open")), num_envs=8, seed=0)
     obs = env.reset()

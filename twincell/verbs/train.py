@@ -46,6 +46,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--n-envs", type=int, default=0, help="parallel environments (default 64 kinematic, 2 twin)")
     p.add_argument("--shards", type=int, default=1,
                    help="kinematic backend: split the cells over this many processes (2 uses both cores)")
+    p.add_argument("--collision-checks", type=int, default=1, metavar="K",
+                   help="kinematic backend: collision tests along each control step's way (default 1: at its end)")
     p.add_argument("--init", help="policy file to start from (e.g. a kinematic pre-training, fine-tuned in the twin)")
     p.add_argument("--learning-rate", type=float, help="initial learning rate (default 3e-4; PPO's decays to 0)")
     p.add_argument("--ent-coef", type=float, help="entropy coefficient (default: PPO 0, SAC auto)")
@@ -61,8 +63,8 @@ def run(args: argparse.Namespace) -> int:
 
     config = TrainConfig(env=env_config(args), algo=args.algo, steps=args.steps, seed=args.seed,
                          backend=args.backend, n_envs=args.n_envs if args.n_envs else (64 if args.backend == "kinematic" else 2),
-                         init=args.init, shards=args.shards, learning_rate=args.learning_rate, ent_coef=args.ent_coef,
-                         rollout=args.rollout)
+                         init=args.init, shards=args.shards, collision_checks=args.collision_checks,
+                         learning_rate=args.learning_rate, ent_coef=args.ent_coef, rollout=args.rollout)
     summary = train(config, args.output, progress=not args.json, command="twincell " + " ".join(sys.argv[1:]))
     if args.json:
         print(json.dumps(summary))
