@@ -68,3 +68,21 @@ def test_the_sweeps_hyper_parameters_change_the_training_and_are_recorded(tmp_pa
         TrainConfig(env=env, n_envs=64, rollout=1000)
     with pytest.raises(ConfigError, match="learning-rate"):
         TrainConfig(env=env, learning_rate=2.0)
+
+
+def test_collision_checks_are_recorded_where_set_and_only_the_kinematic_cell_takes_them(tmp_path):
+    import pytest
+
+    from learn.policy import load_policy
+    from twincell.errors import ConfigError
+
+    env = EnvConfig(spec=CellSpec(task="button_press"))
+    swept = train(TrainConfig(env=env, steps=4096, seed=1, n_envs=16, rollout=2048, collision_checks=4),
+                  tmp_path / "swept", progress=False)
+    plain = train(TrainConfig(env=env, steps=4096, seed=1, n_envs=16, rollout=2048), tmp_path / "plain", progress=False)
+    assert swept["collision_checks"] == 4 and load_policy(swept["policy"], "button_press").meta["collision_checks"] == 4
+    assert "collision_checks" not in plain and "collision_checks" not in load_policy(plain["policy"], "button_press").meta
+    with pytest.raises(ConfigError, match="collision-checks"):
+        TrainConfig(env=env, collision_checks=0)
+    with pytest.raises(ConfigError, match="kinematic cell"):
+        TrainConfig(env=env, backend="twin", n_envs=2, collision_checks=4)
