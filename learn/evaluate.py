@@ -76,7 +76,9 @@ def evaluate(policy_path: str | Path, config: EnvConfig, episodes: int = 200, se
 def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int = 200, seed: int = 0,
                        stochastic: bool = True, collision_checks: int = 1) -> dict:
     """The same episodes (same cell seeds) in the kinematic training cell, all at once: how far the
-    twin's result is from what the policy was trained to do."""
+    twin's result is from what the policy was trained to do, and which links the collisions hit."""
+    from collections import Counter
+
     import numpy as np
 
     from learn.kinematic_cell import KinematicCell
@@ -123,4 +125,8 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
                                          success=bool(s.success[i]), collision=bool(s.collided[i] and not s.success[i]),
                                          overtime=bool(not (s.success[i] or s.collided[i])))
         done |= finished
-    return {"task": config.task, **summarize(outcomes), "cell_steps": int(sum(o.steps for o in outcomes))}
+    # Where the arm was hit: the links of each collision (an episode may count several), the first thing to look at
+    # when the twin and this cell disagree or a scenario's collisions stay high.
+    links = Counter(link for i, o in enumerate(outcomes) if o.collision for link in cell.collided_links[i])
+    return {"task": config.task, **summarize(outcomes), "cell_steps": int(sum(o.steps for o in outcomes)),
+            "collision_links": dict(sorted(links.items()))}

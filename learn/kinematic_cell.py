@@ -99,6 +99,7 @@ class KinematicCell:
         self.value = z(n)  # drawer opening, switch tilt, button depression
         self.stage = np.full(n, Stage.APPROACHING)
         self.collided, self.success = z(n, bool), z(n, bool)
+        self.collided_links: list[tuple[str, ...]] = [()] * n  # the links of each cell's first collision
         self.rng = np.random.default_rng(0)
         self._cache: BatchState | None = None
         if obstacle is not None:
@@ -123,6 +124,8 @@ class KinematicCell:
         self.open_cmd[rows] = True
         self.t[rows], self.steps[rows] = 0.0, 0
         self.held[rows], self.collided[rows], self.success[rows], self.fallen[rows] = False, False, False, False
+        for i in np.flatnonzero(rows):
+            self.collided_links[i] = ()
         self.stage[rows] = Stage.APPROACHING
 
     def _place(self, i: int, xy: np.ndarray, rng: np.random.Generator) -> None:
@@ -212,13 +215,15 @@ class KinematicCell:
         self._update_task(idx, tcp)
         self.prev_x[idx] = tcp[:, 0, 3]
         if self.obstacle is not None:
-            hit = self._collides(idx, frames, self.finger[idx], self.t[idx])
+            hit = self._box_hits(idx, frames, self.finger[idx], self.t[idx])
             # The way there too (``collision_checks`` > 1): a link can cross the 3 mm plate between two step ends.
             for k in range(1, self.collision_checks):
                 s = k / self.collision_checks
-                hit |= self._collides(idx, fk_frames(q_before + (self.q[idx] - q_before) * s),
+                hit |= self._box_hits(idx, fk_frames(q_before + (self.q[idx] - q_before) * s),
                                       finger_before + (self.finger[idx] - finger_before) * s, self.t[idx] - _DT * (1 - s))
-            self.collided[idx] |= hit
+            for j in np.flatnonzero(hit.any(axis=0) & ~self.collided[idx]):
+                self.collided_links[idx[j]] = tuple(sorted({self._box_parts[b][0] for b in np.flatnonzero(hit[:, j])}))
+            self.collided[idx] |= hit.any(axis=0)
 
     def _update_task(self, idx: np.ndarray, tcp: np.ndarray) -> None:
         p = tcp[:, :3, 3]
@@ -283,16 +288,16 @@ class KinematicCell:
                                        (self.t[idx] if t is None else t)[:, None])
         return pose
 
-    def _collides(self, idx: np.ndarray, frames: np.ndarray, finger: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """Any robot link box (the arm in ``frames``, fingers opened by ``finger``) intersecting the obstacle box at
-        time ``t``, all cells and boxes in one test."""
+    def _box_hits(self, idx: np.ndarray, frames: np.ndarray, finger: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """(boxes, cells): which robot link boxes (the arm in ``frames``, fingers opened by ``finger``) intersect the
+        obstacle box at time ``t``, all cells and boxes in one test."""
         links = link_frames(frames, finger)
         poses = np.concatenate([links[name] @ local for name, local, _ in self._box_parts], axis=0)
         halves = np.repeat(self._box_halves, len(idx), axis=0)
         k = len(self._box_parts)
         obstacle = np.tile(self._obstacle_poses(idx, t), (k, 1, 1))
         hit = distance.box_box_overlap(poses, halves, obstacle, np.tile(self.half, (len(poses), 1)))
-        return hit.reshape(k, len(idx)).any(axis=0)
+        return hit.reshape(k, len(idx))
 
     # -- what the env sees ------------------------------------------------------------------
     def observe(self, rows: np.ndarray | None = None) -> BatchState:
