@@ -88,7 +88,7 @@ PLAN = {  # (method, scenario) -> task (or "default") -> learn.ship arguments
     ("improved_ppo", None): {"default": ["--kinematic-steps", "2000000", "--twin-steps", "0"]},
     **{("adaptive_ppo", scenario): _ADAPTIVE for scenario in TABLE3_NAMES},
     # The 3D policies ship at 1,000,000 steps (the paper finds 3D slower to converge; ours settles by about 100,000 but
-    # swings between 73% and 88% training success after; 300,000 with the arm's key vertices was not measured).
+    # swings between 64% and 89% training success after; 300,000 with the arm's key vertices was not measured).
     ("adaptive_ppo", "plate_3d"): {**_ADAPTIVE, "default": ["--kinematic-steps", "1000000", "--twin-steps", "0"]},
 }
 

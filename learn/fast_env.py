@@ -211,8 +211,8 @@ class ShardedVecEnv(_WholeVecEnv):
         self._remotes, self._procs = [], []
         for k in range(shards):
             local, remote = ctx.Pipe()
-            proc = ctx.Process(target=_shard_worker, args=(remote, config.to_dict(), self._per, seed + 1000 * k, collision_checks),
-                               daemon=True)
+            proc = ctx.Process(target=_shard_worker, daemon=True,
+                               args=(remote, config.to_dict(), self._per, seed + 1000 * k, collision_checks))
             proc.start()
             remote.close()
             self._remotes.append(local)
