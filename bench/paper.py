@@ -538,22 +538,26 @@ TABLE4_MOTIONS = ("1d", "2d")
 TABLE4_ROWS = "table4_rows"
 
 
-def _table4_row_inputs(task: str, motion: str) -> dict:
+def _table4_rows() -> dict[tuple[str, str], dict]:
+    """Each row's inputs, by (task, motion)."""
     from twin.distance import ROBOT_VERTICES
 
+    manifest = _sha(_manifest_path("adaptive_ppo"))
     # The robot's key vertices are an input: the session's D_ro (when the policy takes over) rests on them.
-    return {"manifest": _sha(_manifest_path("adaptive_ppo")), "episodes": 30, "seed": 0, "task": task, "motion": motion,
-            "robot_vertices": ROBOT_VERTICES[motion],
-            "command": f"python bench/bench_closed_loop.py --episodes 30 --tasks {task} --motions {motion}"}
+    return {(task, motion): {"manifest": manifest, "episodes": 30, "seed": 0, "task": task, "motion": motion,
+                             "robot_vertices": ROBOT_VERTICES[motion],
+                             "command": f"python bench/bench_closed_loop.py --episodes 30 --tasks {task} --motions {motion}"}
+            for task in TASKS for motion in TABLE4_MOTIONS}
 
 
-def _table4_row_path(task: str, motion: str) -> Path:
-    return CACHE / TABLE4_ROWS / f"{_hash(_table4_row_inputs(task, motion))}.json"
+def _table4_row_path(row_inputs: dict) -> Path:
+    return CACHE / TABLE4_ROWS / f"{_hash(row_inputs)}.json"
 
 
 def _table4_inputs() -> dict:
-    return {"rows": {f"{t} {m}": _hash(_table4_row_inputs(t, m)) for t in TASKS for m in TABLE4_MOTIONS},
-            "done": sorted(f"{t} {m}" for t in TASKS for m in TABLE4_MOTIONS if _table4_row_path(t, m).is_file())}
+    rows = _table4_rows()
+    return {"rows": {f"{t} {m}": _hash(r) for (t, m), r in rows.items()},
+            "done": sorted(f"{t} {m}" for (t, m), r in rows.items() if _table4_row_path(r).is_file())}
 
 
 def _table4_compute(inputs: dict, train: bool = False) -> dict:
@@ -564,21 +568,19 @@ def _table4_compute(inputs: dict, train: bool = False) -> dict:
     from bench_closed_loop import run as closed_loop
 
     rows = []
-    for task in TASKS:
-        for motion in TABLE4_MOTIONS:
-            path = _table4_row_path(task, motion)
-            if not path.is_file():
-                row_inputs = _table4_row_inputs(task, motion)
-                with tempfile.TemporaryDirectory(prefix="paper_table4_") as folder:
-                    (r,) = closed_loop([task], [motion], row_inputs["episodes"], row_inputs["seed"], False, Path(folder),
-                                       progress=lambda row: print(f"  {row['task']} {row['motion']}: "
-                                                                  f"{row['success']}/{row['episodes']}", file=sys.stderr))
-                row = {k: r[k] for k in ("task", "motion", "episodes", "success", "overtime", "collision",
-                                         "mean_time_s", "lost")}
-                path.parent.mkdir(parents=True, exist_ok=True)
-                path.write_text(json.dumps({"inputs": row_inputs, "revision": _revision(),
-                                            "computed_at": datetime.date.today().isoformat(), "row": row}, indent=1) + "\n")
-            rows.append(json.loads(path.read_text()))
+    for (task, motion), row_inputs in _table4_rows().items():
+        path = _table4_row_path(row_inputs)
+        if not path.is_file():
+            with tempfile.TemporaryDirectory(prefix="paper_table4_") as folder:
+                (r,) = closed_loop([task], [motion], row_inputs["episodes"], row_inputs["seed"], False, Path(folder),
+                                   progress=lambda row: print(f"  {row['task']} {row['motion']}: "
+                                                              f"{row['success']}/{row['episodes']}", file=sys.stderr))
+            row = {k: r[k] for k in ("task", "motion", "episodes", "success", "overtime", "collision", "mean_time_s",
+                                     "lost")}
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps({"inputs": row_inputs, "revision": _revision(),
+                                        "computed_at": datetime.date.today().isoformat(), "row": row}, indent=1) + "\n")
+        rows.append(json.loads(path.read_text()))
     return {"rows": [r["row"] for r in rows], "revisions": sorted({r["revision"] for r in rows})}
 
 

@@ -20,7 +20,7 @@ from planning.kinematics import fk_frames, ik_nearest_batch, tcp_to_flange
 from twin import distance
 from twincell.errors import ConfigError
 from twin.obstacle import OBSTACLE_SHAPES, rail_position, sample_motion
-from twin.robot import link_frames, part_boxes
+from twin.robot import box_poses, collision_boxes, link_frames
 from planning.stages import GRASP_TASKS, Stage, next_stage
 from twin.tasks import (BICYL_HALF_HEIGHT, CUBE_HALF, FINGERTIP_BELOW_TCP, TARGET_REGION, ButtonPress, CubePush,
                         DrawerOpen, LightSwitch)
@@ -75,14 +75,6 @@ class KinematicCell:
         self.noise = distance_noise
         self.obstacle_vertices = obstacle_vertices
         self.key_points = distance.robot_key_points(distance.robot_vertices(motion, robot_vertices))
-        # One (link, box pose in link) entry per collision box of the distal links.
-        self._box_parts, halves = [], []
-        for name in ("link_1", "link_2", "link_3", "link_4", "link_5", "link_6", "gripper_base", "finger_left",
-                     "finger_right"):
-            local, half = part_boxes(name)
-            self._box_parts += [(name, local[k], half[k]) for k in range(len(local))]
-            halves += list(half)
-        self._box_halves = np.array(halves)
         z = np.zeros
         self.q = np.tile(zu3.HOME_Q, (n, 1))
         self.finger = np.full(n, zu3.FINGER_TRAVEL)
@@ -221,8 +213,9 @@ class KinematicCell:
                 s = k / self.collision_checks
                 hit |= self._box_hits(idx, fk_frames(q_before + (self.q[idx] - q_before) * s),
                                       finger_before + (self.finger[idx] - finger_before) * s, self.t[idx] - _DT * (1 - s))
+            names = collision_boxes()[0]
             for j in np.flatnonzero(hit.any(axis=0) & ~self.collided[idx]):
-                self.collided_links[idx[j]] = tuple(sorted({self._box_parts[b][0] for b in np.flatnonzero(hit[:, j])}))
+                self.collided_links[idx[j]] = tuple(sorted({names[b] for b in np.flatnonzero(hit[:, j])}))
             self.collided[idx] |= hit.any(axis=0)
 
     def _update_task(self, idx: np.ndarray, tcp: np.ndarray) -> None:
@@ -291,10 +284,10 @@ class KinematicCell:
     def _box_hits(self, idx: np.ndarray, frames: np.ndarray, finger: np.ndarray, t: np.ndarray) -> np.ndarray:
         """(boxes, cells): which robot link boxes (the arm in ``frames``, fingers opened by ``finger``) intersect the
         obstacle box at time ``t``, all cells and boxes in one test."""
-        links = link_frames(frames, finger)
-        poses = np.concatenate([links[name] @ local for name, local, _ in self._box_parts], axis=0)
-        halves = np.repeat(self._box_halves, len(idx), axis=0)
-        k = len(self._box_parts)
+        poses = box_poses(frames, finger)
+        k = len(poses)
+        poses = poses.reshape(k * len(idx), 4, 4)
+        halves = np.repeat(collision_boxes()[2], len(idx), axis=0)
         obstacle = np.tile(self._obstacle_poses(idx, t), (k, 1, 1))
         hit = distance.box_box_overlap(poses, halves, obstacle, np.tile(self.half, (len(poses), 1)))
         return hit.reshape(k, len(idx))

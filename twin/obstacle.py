@@ -164,9 +164,9 @@ def sample_motion(motion: str, rng: np.random.Generator, shape: str | None = "pl
 
     A start closer to the arm at home than START_CLEARANCE is drawn again (``shape`` None: no obstacle, nothing
     to keep clear). The 1D and 2D rails never start the plate or the bar that close (10.8 cm at least; the large
-    plate, on the 2D rail, in 2.6% of its starts); on the 3D rail, which crosses the gripper's height, a quarter of the
-    starts would have the plate within 10 cm of the arm and a tenth within 5 cm before the arm has moved: a
-    collision no planner can avoid, not a test of one."""
+    plate, on the 2D rail, in 2.6% of its starts); on the 3D rail, which crosses the gripper's height, a quarter
+    of the starts would have the plate within 10 cm of the arm and a tenth within 5 cm before the arm has moved:
+    a collision no planner can avoid, not a test of one."""
     low, high = rail_bounds(motion)
     axes = _AXES[motion]
     for _ in range(_MAX_DRAWS):

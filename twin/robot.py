@@ -20,8 +20,8 @@ import numpy as np
 from planning import zu3
 from planning.transforms import rpy_to_matrix
 
-__all__ = ["Part", "LINK_PARTS", "FINGER_JOINTS", "ARM_LINKS", "robot_urdf", "write_urdf", "part_boxes", "link_frames",
-           "home_boxes"]
+__all__ = ["Part", "LINK_PARTS", "FINGER_JOINTS", "ARM_LINKS", "MOVING_LINKS", "robot_urdf", "write_urdf",
+           "part_boxes", "link_frames", "collision_boxes", "box_poses", "home_boxes"]
 
 _H = math.pi / 2
 
@@ -78,6 +78,7 @@ LINK_PARTS: dict[str, tuple[Part, ...]] = {
 }
 
 ARM_LINKS = ("link_1", "link_2", "link_3", "link_4", "link_5", "link_6")
+MOVING_LINKS = (*ARM_LINKS, "gripper_base", "finger_left", "finger_right")  # all but the base
 FINGER_JOINTS = ("finger_left_joint", "finger_right_joint")
 FINGER_BASE_Z = 0.06  # where the fingers slide, along the flange z axis
 _MASS = {"base_link": 4.0, "link_1": 2.0, "link_2": 2.5, "link_3": 1.4, "link_4": 0.6, "link_5": 0.6,
@@ -117,7 +118,7 @@ def _link_xml(name: str, visual: bool) -> str:
 def robot_urdf(visual: bool = True) -> str:
     """The Zu3 + gripper URDF, as text. Revolute joints 1-6, a fixed gripper mount, two prismatic fingers.
     ``visual=False`` leaves out the visual elements, for physics-only scenes that have no renderer."""
-    links = ["base_link", *ARM_LINKS, "gripper_base", "finger_left", "finger_right"]
+    links = ["base_link", *MOVING_LINKS]
     out = ['<?xml version="1.0"?>', '<robot name="jaka_zu3">']
     out += [_link_xml(n, visual) for n in links]
     parent = "base_link"
@@ -178,19 +179,35 @@ def link_frames(frames: np.ndarray, finger: np.ndarray) -> dict[str, np.ndarray]
     return out
 
 
+@functools.lru_cache(maxsize=None)
+def collision_boxes() -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
+    """Every collision box of the moving links, in ``MOVING_LINKS`` order: its link's name, its pose in that link
+    (k, 4, 4) and its half extents (k, 3) (read-only)."""
+    names, poses, halves = [], [], []
+    for name in MOVING_LINKS:
+        local, half = part_boxes(name)
+        names += [name] * len(local)
+        poses.append(local)
+        halves.append(half)
+    poses, halves = np.concatenate(poses), np.concatenate(halves)
+    poses.setflags(write=False)
+    halves.setflags(write=False)
+    return tuple(names), poses, halves
+
+
+def box_poses(frames: np.ndarray, finger: np.ndarray) -> np.ndarray:
+    """World poses (k, N, 4, 4) of the ``collision_boxes`` for N arms (``link_frames``' arguments)."""
+    links = link_frames(frames, finger)
+    names, local, _ = collision_boxes()
+    return np.stack([links[name] @ local[b] for b, name in enumerate(names)])
+
+
 @functools.lru_cache(maxsize=1)
 def home_boxes() -> tuple[np.ndarray, np.ndarray]:
     """The arm's collision boxes at home (``zu3.HOME_Q``, gripper open) in the world frame: (k, 4, 4) poses and
     (k, 3) half extents (read-only), for checking that an episode's obstacle starts clear of the arm."""
     from planning.kinematics import fk_frames
 
-    links = link_frames(fk_frames(zu3.HOME_Q)[None], np.array([zu3.FINGER_TRAVEL]))
-    poses, halves = [], []
-    for name in (*ARM_LINKS, "gripper_base", "finger_left", "finger_right"):
-        local, half = part_boxes(name)
-        poses.append(links[name][0] @ local)
-        halves.append(half)
-    poses, halves = np.concatenate(poses), np.concatenate(halves)
+    poses = box_poses(fk_frames(zu3.HOME_Q)[None], np.array([zu3.FINGER_TRAVEL]))[:, 0]
     poses.setflags(write=False)
-    halves.setflags(write=False)
-    return poses, halves
+    return poses, collision_boxes()[2]
