@@ -83,6 +83,8 @@ class EnvConfig:
         reward = {f.name: getattr(self.reward, f.name) for f in fields(RewardConfig)}
         out["reward"] = {**{k: reward[k] for k in ("lambda1", "lambda2", "lambda3", "lambda4")}, "d_f": p.d_f,
                          "alpha": reward["alpha"]}
+        if reward["step_cost"]:  # not the paper's: only where set
+            out["reward"]["step_cost"] = reward["step_cost"]
         if self.action != "step":  # only where it is not the paper's: every earlier policy's header stays as it was
             out["action"] = self.action
         return out

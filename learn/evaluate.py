@@ -74,14 +74,15 @@ def evaluate(policy_path: str | Path, config: EnvConfig, episodes: int = 200, se
 
 
 def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int = 200, seed: int = 0,
-                       stochastic: bool = True, collision_checks: int = 1) -> dict:
+                       stochastic: bool = True, fidelity=None) -> dict:
     """The same episodes (same cell seeds) in the kinematic training cell, all at once: how far the
-    twin's result is from what the policy was trained to do, and which links the collisions hit."""
+    twin's result is from what the policy was trained to do, and which links the collisions hit. ``fidelity``: the
+    cell's ``CellFidelity`` (default: the one the shipped recipes train in)."""
     from collections import Counter
 
     import numpy as np
 
-    from learn.kinematic_cell import KinematicCell
+    from learn.kinematic_cell import CellFidelity, KinematicCell
     from learn.policy import load_policy
     from planning.adaptive import DroHistory, drives_geometry, switch_distance
     from planning.control import GeometryController, observation_batch, rl_goal_batch
@@ -94,7 +95,7 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
     seeds = np.array(eval_seeds(seed, episodes))
     spec, p = config.spec, config.planner
     cell = KinematicCell(spec.task, episodes, obstacle=spec.obstacle, motion=spec.motion,
-                         distance_noise=spec.distance_noise, collision_checks=collision_checks)
+                         distance_noise=spec.distance_noise, fidelity=fidelity or CellFidelity())
     cell.rng = np.random.default_rng(seed)
     cell.reset(np.ones(episodes, bool), seeds)
     controllers = [GeometryController(config.task, p.d_s) for _ in range(episodes)]

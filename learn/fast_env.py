@@ -13,7 +13,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
 from learn.envs import TRAIN_SEED_LIMIT, EnvConfig
-from learn.kinematic_cell import BatchState, KinematicCell
+from learn.kinematic_cell import BatchState, CellFidelity, KinematicCell
 from learn.reward import reward_terms
 from planning.adaptive import DroHistory, drives_geometry, switch_distance
 from planning.control import (ACT_DIM, OBS_DIM, WAYPOINT_REACH, WAYPOINT_STEPS, GeometryController, observation_batch,
@@ -44,14 +44,15 @@ class _WholeVecEnv(VecEnv):
 class FastVecEnv(_WholeVecEnv):
     """``num_envs`` kinematic cells; each agent step runs the policy's cell step and then the geometry
     planner's steps until D_ro is at or below the switch distance again (adaptive mode), counting every
-    cell step. ``collision_checks``: ``KinematicCell``'s tests per control step."""
+    cell step. ``fidelity``: how closely the cells follow the twin (``CellFidelity``)."""
 
-    def __init__(self, config: EnvConfig, num_envs: int = 16, seed: int = 0, collision_checks: int = 1) -> None:
+    def __init__(self, config: EnvConfig, num_envs: int = 16, seed: int = 0,
+                 fidelity: CellFidelity = CellFidelity()) -> None:
         self.config = config
         self.render_mode = None
         spec = config.spec
         self.cell = KinematicCell(spec.task, num_envs, obstacle=spec.obstacle, motion=spec.motion,
-                                  distance_noise=spec.distance_noise, collision_checks=collision_checks)
+                                  distance_noise=spec.distance_noise, fidelity=fidelity)
         self.cell.rng = np.random.default_rng(seed + 7919)
         super().__init__(num_envs, spaces.Box(-5.0, 5.0, (OBS_DIM,), np.float32),
                          spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32))
@@ -178,11 +179,11 @@ class FastVecEnv(_WholeVecEnv):
         pass
 
 
-def _shard_worker(remote, config_dict: dict, num_envs: int, seed: int, collision_checks: int) -> None:
+def _shard_worker(remote, config_dict: dict, num_envs: int, seed: int, fidelity: CellFidelity) -> None:
     import torch
 
     torch.set_num_threads(1)
-    env = FastVecEnv(EnvConfig.from_dict(config_dict), num_envs, seed=seed, collision_checks=collision_checks)
+    env = FastVecEnv(EnvConfig.from_dict(config_dict), num_envs, seed=seed, fidelity=fidelity)
     while True:
         cmd, data = remote.recv()
         if cmd == "reset":
@@ -200,7 +201,7 @@ class ShardedVecEnv(_WholeVecEnv):
     kinematic cells on every core. Shard k is seeded ``seed + 1000 k``."""
 
     def __init__(self, config: EnvConfig, num_envs: int = 64, shards: int = 2, seed: int = 0,
-                 collision_checks: int = 1) -> None:
+                 fidelity: CellFidelity = CellFidelity()) -> None:
         import multiprocessing as mp
 
         if num_envs % shards:
@@ -212,7 +213,7 @@ class ShardedVecEnv(_WholeVecEnv):
         for k in range(shards):
             local, remote = ctx.Pipe()
             proc = ctx.Process(target=_shard_worker, daemon=True,
-                               args=(remote, config.to_dict(), self._per, seed + 1000 * k, collision_checks))
+                               args=(remote, config.to_dict(), self._per, seed + 1000 * k, fidelity))
             proc.start()
             remote.close()
             self._remotes.append(local)

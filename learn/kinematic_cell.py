@@ -1,11 +1,12 @@
 """A vectorised kinematic model of the cell for fast training: N cells stepped at once in numpy.
 
-The arm goes exactly where IK puts it (the twin's stiff drives track to well under a millimetre), the
-obstacle follows the same rail function as the twin, D_ro uses the same key vertices, and collision is
-the robot's collision boxes against the obstacle box. The fixtures are modelled kinematically: a grabbed
-object rides with the gripper, the drawer opens as far as the gripper pulls it, the switch follows the
-gripper around its pivot, the button goes down under the fingertips, the cube is pushed ahead of the
-fingers. Evaluation runs in the SAPIEN twin; this model exists so that training fits the budget.
+The arm goes exactly where IK puts it (the twin's stiff drives track to well under a millimetre), at once or,
+with ``CellFidelity.speed_limit``, at the joints' rated speed as in the twin; the obstacle follows the same rail
+function as the twin, D_ro uses the same key vertices, and collision is the robot's collision boxes against the
+obstacle box. The fixtures are modelled kinematically: a grabbed object rides with the gripper, the drawer opens
+as far as the gripper pulls it, the switch follows the gripper around its pivot, the button goes down under the
+fingertips, the cube is pushed ahead of the fingers. Evaluation runs in the SAPIEN twin; this model exists so
+that training fits the budget.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planning import zu3
+from planning.control import MAX_JOINT_STEP, RL_FLOOR, limit_joint_step
 from planning.kinematics import fk_frames, ik_nearest_batch, tcp_to_flange
 from twin import distance
 from twincell.errors import ConfigError
@@ -25,7 +27,7 @@ from planning.stages import GRASP_TASKS, Stage, next_stage
 from twin.tasks import (BICYL_HALF_HEIGHT, CUBE_HALF, FINGERTIP_BELOW_TCP, TARGET_REGION, ButtonPress, CubePush,
                         DrawerOpen, LightSwitch)
 
-__all__ = ["KinematicCell", "BatchState"]
+__all__ = ["KinematicCell", "BatchState", "CellFidelity"]
 
 _DT = 0.05
 _FINGER_SPEED = 0.008  # m per control step, about the twin's finger drive
@@ -38,6 +40,36 @@ def _down_poses(position: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     m[:, 0, 0], m[:, 0, 1], m[:, 1, 0], m[:, 1, 1], m[:, 2, 2], m[:, 3, 3] = c, s, s, -c, -1.0, 1.0
     m[:, :3, 3] = position
     return m
+
+
+@dataclass(frozen=True)
+class CellFidelity:
+    """Where the kinematic cell can follow the twin more closely than the cell every shipped recipe trained in (the
+    defaults), at a cost in speed. ``collision_checks``: collision tests along each control step's way (1: at its end
+    only, where a link can cross the 3 mm plate unseen between two tests; the twin's contacts see every crossing).
+    ``speed_limit``: the joints move at most their rated speed a step, a branch change carried through, as the twin's
+    ``planning.control.JointMotion`` moves them; without it the arm is at each IK solution at once, a step the twin
+    takes several for (in 3D, 29% of the shipped button_press policy's steps)."""
+
+    collision_checks: int = 1
+    speed_limit: bool = False
+
+    def __post_init__(self) -> None:
+        if isinstance(self.collision_checks, bool) or not isinstance(self.collision_checks, int) or \
+                self.collision_checks < 1:
+            raise ConfigError(f"--collision-checks (collision tests per control step) must be a whole number >= 1 (1: "
+                              f"at the step's end only), got {self.collision_checks!r}")
+        if not isinstance(self.speed_limit, bool):
+            raise ConfigError(f"speed_limit must be true or false, got {self.speed_limit!r}")
+
+    def header(self) -> dict:
+        """The settings that differ from the defaults, for a policy file's header (a default run's is as it was)."""
+        return {k: v for k, v in vars(self).items() if v != getattr(CellFidelity, k)}
+
+    def flags(self) -> list[str]:
+        """The same as ``twincell train`` flags."""
+        return ((["--collision-checks", str(self.collision_checks)] if self.collision_checks != 1 else [])
+                + (["--speed-limit"] if self.speed_limit else []))
 
 
 @dataclass
@@ -63,11 +95,8 @@ class KinematicCell:
 
     def __init__(self, task: str, n: int, obstacle: str | None = "plate", motion: str = "1d",
                  distance_noise: float = 0.0, robot_vertices: int | None = None, obstacle_vertices: int = 9,
-                 collision_checks: int = 1) -> None:
-        if isinstance(collision_checks, bool) or not isinstance(collision_checks, int) or collision_checks < 1:
-            raise ConfigError(f"collision checks per control step must be a whole number >= 1 (1: at the step's end "
-                              f"only), got {collision_checks!r}")
-        self.collision_checks = collision_checks
+                 fidelity: CellFidelity = CellFidelity()) -> None:
+        self.fidelity = fidelity
         self.task, self.n, self.motion = task, n, motion
         self.grasp_task = task in GRASP_TASKS
         self.obstacle = obstacle
@@ -77,6 +106,8 @@ class KinematicCell:
         self.key_points = distance.robot_key_points(distance.robot_vertices(motion, robot_vertices))
         z = np.zeros
         self.q = np.tile(zu3.HOME_Q, (n, 1))
+        self.tcp_z = np.full(n, zu3.HOME_TCP[2])
+        self.pending, self.carrying = np.tile(zu3.HOME_Q, (n, 1)), z(n, bool)  # a carried joint move (speed_limit)
         self.finger = np.full(n, zu3.FINGER_TRAVEL)
         self.open_cmd = np.ones(n, bool)
         self.t, self.steps = z(n), z(n, int)
@@ -111,6 +142,7 @@ class KinematicCell:
             self._place(i, xy, rng)
             self._sample_motion(i, rng)
         self.q[rows] = zu3.HOME_Q
+        self.tcp_z[rows], self.carrying[rows] = zu3.HOME_TCP[2], False
         self.prev_x[rows] = zu3.HOME_TCP[0]
         self.finger[rows] = zu3.FINGER_TRAVEL
         self.open_cmd[rows] = True
@@ -193,9 +225,9 @@ class KinematicCell:
         if len(idx) == 0:
             return
         q_before, finger_before = self.q[idx], self.finger[idx].copy()
-        q, ok = ik_nearest_batch(tcp_to_flange(tcp_goal[idx]), self.q[idx])
-        # Joint moves are not speed-limited here: the twin limits them (planning.control.JointMotion).
-        self.q[idx] = np.where(ok[:, None], np.clip(q, zu3.LOWER, zu3.UPPER), self.q[idx])
+        q, ok = ik_nearest_batch(tcp_to_flange(tcp_goal[idx]), q_before)
+        q = np.where(ok[:, None], np.clip(q, zu3.LOWER, zu3.UPPER), q_before)
+        self.q[idx] = self._speed_limited(idx, q, ok) if self.fidelity.speed_limit else q
         self.open_cmd[idx] = gripper_open[idx]
         target_finger = np.where(gripper_open[idx], zu3.FINGER_TRAVEL, 0.0)
         self.finger[idx] += np.clip(target_finger - self.finger[idx], -_FINGER_SPEED, _FINGER_SPEED)
@@ -204,19 +236,36 @@ class KinematicCell:
         frames = fk_frames(self.q[idx])
         tcp = frames[:, 5].copy()
         tcp[:, :3, 3] += tcp[:, :3, 2] * zu3.TCP_OFFSET
+        self.tcp_z[idx] = tcp[:, 2, 3]
         self._update_task(idx, tcp)
         self.prev_x[idx] = tcp[:, 0, 3]
         if self.obstacle is not None:
             hit = self._box_hits(idx, frames, self.finger[idx], self.t[idx])
             # The way there too (``collision_checks`` > 1): a link can cross the 3 mm plate between two step ends.
-            for k in range(1, self.collision_checks):
-                s = k / self.collision_checks
+            checks = self.fidelity.collision_checks
+            for k in range(1, checks):
+                s = k / checks
                 hit |= self._box_hits(idx, fk_frames(q_before + (self.q[idx] - q_before) * s),
                                       finger_before + (self.finger[idx] - finger_before) * s, self.t[idx] - _DT * (1 - s))
             names = collision_boxes()[0]
             for j in np.flatnonzero(hit.any(axis=0) & ~self.collided[idx]):
                 self.collided_links[idx[j]] = tuple(sorted({names[b] for b in np.flatnonzero(hit[:, j])}))
             self.collided[idx] |= hit.any(axis=0)
+
+    def _speed_limited(self, idx: np.ndarray, q: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """The twin's joint motion (``planning.control.JointMotion`` at the rated speeds), vectorised: each joint at
+        most ``MAX_JOINT_STEP`` per step, and a move that needs more (another IK branch) carried through in joint
+        space before new goals are taken, except near the table (TCP below ``RL_FLOOR``). The arm has no lag here,
+        so the measured joints and the last command are one."""
+        q_now = self.q[idx]
+        high = self.tcp_z[idx] >= RL_FLOOR
+        carrying = self.carrying[idx] & high
+        target = np.where(carrying[:, None], self.pending[idx], q)
+        starts = ~carrying & ok & high & np.any(np.abs(q - q_now) > MAX_JOINT_STEP, axis=1)
+        self.pending[idx[starts]] = q[starts]
+        limited = limit_joint_step(target, q_now, MAX_JOINT_STEP)
+        self.carrying[idx] = (carrying | starts) & ~np.all(limited == self.pending[idx], axis=1)
+        return limited
 
     def _update_task(self, idx: np.ndarray, tcp: np.ndarray) -> None:
         p = tcp[:, :3, 3]

@@ -6,6 +6,11 @@ r = α · (R_A + R_O + R_E + R_S0 + R_S1 + R_S2 + R_S3), with
   R_E = λ2 + λ3·(λ4 − D_gp) in stage 3 (Eq. 12),
   and the phase rewards −1 collide, +1 arrive, +5 manipulate, +10 finish (Eqs. 13-16), each paid on
   the step its event happens. α is the reward factor of §4.2.3.
+
+Not the paper's: an optional cost per cell step, R_T = −``step_cost`` (default 0). R_A is positive within
+λ1 = 0.3 m of the target and R_E positive all through stage 3 (0.3-0.4 a step, 0.1 per metre nearer the goal), so
+under γ = 0.95 a policy that waits where it is safe earns nearly what one that finishes does: the hovering
+``bench/bench_completion_time.py`` measures.
 """
 
 from __future__ import annotations
@@ -30,12 +35,17 @@ class RewardConfig:
     lambda3: float = 0.1
     lambda4: float = 1.0
     alpha: float = 1.0
+    step_cost: float = 0.0  # R_T, not the paper's (the module's docstring)
 
     def __post_init__(self) -> None:
         for name in ("lambda1", "lambda2", "lambda3", "lambda4", "alpha"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
                 raise ConfigError(f"reward {name} must be a positive number, got {value!r}")
+        if not isinstance(self.step_cost, (int, float)) or isinstance(self.step_cost, bool) or \
+                not 0 <= self.step_cost < 10:
+            raise ConfigError(f"reward step_cost (--step-cost) must be a number in [0, 10) per cell step, got "
+                              f"{self.step_cost!r}")
 
 
 @dataclass(frozen=True)
@@ -48,6 +58,7 @@ class RewardTerms:
     r_s2: float
     r_s3: float
     total: float
+    r_t: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -77,8 +88,9 @@ def reward_terms(stage, d_gt, d_gp, d_ro, events: StepEvents, d_f: float,
     r_s1 = np.where(events.arrived, 1.0, 0.0)
     r_s2 = np.where(events.manipulated, 5.0, 0.0)
     r_s3 = np.where(events.finished, 10.0, 0.0)
-    total = c.alpha * (r_a + r_o + r_e + r_s0 + r_s1 + r_s2 + r_s3)
-    terms = (r_a, r_o, r_e, r_s0, r_s1, r_s2, r_s3, total)
+    r_t = np.full(np.shape(r_a), -float(c.step_cost))
+    total = c.alpha * (r_a + r_o + r_e + r_s0 + r_s1 + r_s2 + r_s3 + r_t)
+    terms = (r_a, r_o, r_e, r_s0, r_s1, r_s2, r_s3, total, r_t)
     if total.ndim == 0:
         return RewardTerms(*(float(t) for t in terms))
     return RewardTerms(*terms)

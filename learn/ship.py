@@ -21,6 +21,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from learn.kinematic_cell import CellFidelity
 from learn.policy import file_sha256
 from learn.shipped import METHODS, method_dir, read_manifest, scenario_name
 from twincell.spec import TASK_NAMES
@@ -118,15 +119,15 @@ def _scenario(cell: list[str]) -> str | None:
 
 
 def ship(task: str, runs: Path, kinematic_steps: int, twin_steps: int, episodes: int, seed: int,
-         method: str = "adaptive_ppo", obstacle: str = "plate", motion: str = "1d", collision_checks: int = 1) -> dict:
+         method: str = "adaptive_ppo", obstacle: str = "plate", motion: str = "1d",
+         fidelity: CellFidelity = CellFidelity()) -> dict:
     cell = _cell(obstacle, motion)
-    checks = ["--collision-checks", str(collision_checks)] if collision_checks != 1 else []
     flags = METHODS[method] + cell
     name = "_".join([task] + ([method] if method != "adaptive_ppo" else []) + ([_scenario(cell)] if cell else []))
     # Trained on the paper's switch (the policy is asked whenever D_ro <= D_T, near the target too), as
     # the shipped files were; evaluated, like every session, with the task zone.
     pre = ["train", "--task", task, *flags, "--backend", "kinematic", "--steps", str(kinematic_steps), "--seed",
-           str(seed), "--task-zone", "0", *shard_flags(method), *checks,
+           str(seed), "--task-zone", "0", *shard_flags(method), *fidelity.flags(),
            "-o", str(runs / f"{name}_kinematic"), "--json"]
     pre_summary = twincell_json(pre)
     fine = ["train", "--task", task, *flags, "--backend", "twin", "--steps", str(twin_steps), "--seed", str(seed),
@@ -136,7 +137,7 @@ def ship(task: str, runs: Path, kinematic_steps: int, twin_steps: int, episodes:
     final = runs / name / "policy.policy" if fine_summary else runs / f"{name}_kinematic" / "policy.policy"
     stages = [pre_summary] + ([fine_summary] if fine_summary else [])
     extra = (f" --method {method}" if method != "adaptive_ppo" else "") + (" " + " ".join(cell) if cell else "") + \
-        (" " + " ".join(checks) if checks else "")
+        "".join(" " + flag for flag in fidelity.flags())
     return _package(task, method, stages, ["twincell " + " ".join(pre)] + (["twincell " + " ".join(fine)] if fine_summary else []),
                     f"python -m learn.ship{extra} --tasks {task} --kinematic-steps {kinematic_steps} --twin-steps "
                     f"{twin_steps}", final, episodes, twin_steps > 0, cell)
@@ -194,6 +195,8 @@ def main() -> None:
     parser.add_argument("--twin-steps", type=int, default=100_000)
     parser.add_argument("--collision-checks", type=int, default=1, metavar="K",
                         help="the kinematic stage's collision tests along each control step (twincell train)")
+    parser.add_argument("--speed-limit", action="store_true",
+                        help="the kinematic stage's joints at their rated speed, as in the twin (twincell train)")
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--from", dest="run", metavar="RUN",
@@ -225,7 +228,8 @@ def main() -> None:
                              Path(args.evaluated) if args.evaluated else None)
         else:
             entry = ship(task, Path(args.runs), args.kinematic_steps, args.twin_steps, args.episodes, args.seed,
-                         args.method, args.obstacle, args.motion, args.collision_checks)
+                         args.method, args.obstacle, args.motion,
+                         CellFidelity(collision_checks=args.collision_checks, speed_limit=args.speed_limit))
         # Read again just before writing: another ship of the same folder (another task, trained meanwhile) may have
         # written its entry since this one started, and it must not be lost.
         manifest = read_manifest(args.method, scenario)

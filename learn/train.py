@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from learn.envs import EnvConfig, TwinCellEnv
+from learn.kinematic_cell import CellFidelity
 from twincell.errors import ConfigError, UnknownNameError
 
 __all__ = ["TrainConfig", "train", "PPO_PAPER"]
@@ -37,9 +38,7 @@ class TrainConfig:
     net_arch: tuple[int, ...] = (64, 64)
     init: str | None = None  # a policy file to start from (PPO): actor, critic and action noise
     shards: int = 1  # kinematic backend: processes the cells are split over (2 uses both cores)
-    # kinematic backend: collision tests per control step along the arm's way (1: at the step's end only, where a link
-    # can cross the 3 mm plate unseen between two tests; the twin's contacts see every crossing)
-    collision_checks: int = 1
+    fidelity: CellFidelity = field(default_factory=CellFidelity)  # kinematic backend: how closely it follows the twin
     # The hyper-parameters a baseline's sweep tunes (None: the paper's PPO settings, SAC's below): the initial
     # learning rate (PPO's decays linearly to 0), the entropy coefficient (PPO: 0; SAC: "auto", tuned to a target
     # entropy) and PPO's rollout, in transitions over all environments (the paper's buffer of 10,240).
@@ -62,12 +61,9 @@ class TrainConfig:
                               f"must hold at least one batch ({PPO_PAPER['batch_size']})")
         if self.learning_rate is not None and not 0 < self.learning_rate < 1:
             raise ConfigError(f"--learning-rate must lie in (0, 1), got {self.learning_rate}")
-        if isinstance(self.collision_checks, bool) or not isinstance(self.collision_checks, int) or \
-                self.collision_checks < 1:
-            raise ConfigError(f"--collision-checks must be a whole number >= 1, got {self.collision_checks!r}")
-        if self.collision_checks != 1 and self.backend != "kinematic":
-            raise ConfigError("--collision-checks is the kinematic cell's: the twin's contacts see the whole step; "
-                              "leave it out with --backend twin")
+        if self.fidelity.header() and self.backend != "kinematic":
+            raise ConfigError(f"{' '.join(self.fidelity.flags())} set the kinematic cell's fidelity to the twin: "
+                              "leave them out with --backend twin")
         if self.ent_coef is not None and not 0 <= self.ent_coef < 1:
             raise ConfigError(f"--ent-coef must lie in [0, 1), got {self.ent_coef}")
 
@@ -190,17 +186,16 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, command: 
     if config.backend == "kinematic":
         from learn.fast_env import FastVecEnv, ShardedVecEnv
 
-        checks = config.collision_checks
-        vec = (ShardedVecEnv(config.env, config.n_envs, config.shards, seed=config.seed, collision_checks=checks)
-               if config.shards > 1 else FastVecEnv(config.env, config.n_envs, seed=config.seed, collision_checks=checks))
+        fidelity = config.fidelity
+        vec = (ShardedVecEnv(config.env, config.n_envs, config.shards, seed=config.seed, fidelity=fidelity)
+               if config.shards > 1 else FastVecEnv(config.env, config.n_envs, seed=config.seed, fidelity=fidelity))
     else:
         env_fns = [_make_env(config.env, rank, config.seed) for rank in range(config.n_envs)]
         vec = SubprocVecEnv(env_fns) if config.n_envs > 1 else DummyVecEnv(env_fns)
         vec.seed(config.seed)
     label = f"{config.env.planner.mode} {config.algo.upper()}"
     hyper = {k: getattr(config, k) for k in ("learning_rate", "ent_coef", "rollout") if getattr(config, k) is not None}
-    if config.collision_checks != 1:  # in the header only where set, so a default run's file is as it always was
-        hyper["collision_checks"] = config.collision_checks
+    hyper.update(config.fidelity.header())  # only where set, so a default run's file is as it always was
     meta = {"task": config.env.task, "algo": config.algo, "mode": config.env.planner.mode, "label": label,
             "env": config.env.to_dict(), "seed": config.seed, "backend": config.backend, **hyper}
     recorder = _Recorder(out, config.steps, config.checkpoint_every, meta, progress)

@@ -334,7 +334,7 @@ def test_target_half_hidden_by_the_obstacle_is_still_found_and_the_obstacle_come
     cell.obstacle.set_pose(sapien.Pose(on_line + np.array([0.0, -0.045, 0.0])))
     source = SapienCameraSource(cell, DepthNoise(), seed=1)
     frame = source.read()
-    seg, labels = source.last_raw.segmentation, source.last_raw.labels
+    seg = source.last_raw.segmentation
     cube_id = cell.task.target_entity.per_scene_id
     seen = int((seg == cube_id).sum())
     depth = frame.depth.copy()

@@ -73,7 +73,7 @@ def test_urdf_verb_writes_the_file(tmp_path, capsys):
 
 def test_eval_in_the_kinematic_cell_names_the_links_its_collisions_hit(capsys):
     """The shipped 3D policy over 60 episodes in the training cell, tested along each step: its collisions are counted
-    by link, at least one per collision; --collision-checks without --kinematic is refused in one line."""
+    by link, at least one per collision; --collision-checks or --speed-limit without --kinematic is refused in one line."""
     policy = "learn/policies/scenarios/plate_3d/button_press.policy"
     assert main(["eval", "--task", "button_press", "--obstacle", "plate", "--motion", "3d", "--policy", policy,
                  "--episodes", "60", "--kinematic", "--collision-checks", "4", "--json"]) == 0
@@ -83,5 +83,5 @@ def test_eval_in_the_kinematic_cell_names_the_links_its_collisions_hit(capsys):
     assert set(report["collision_links"]) <= {"link_1", "link_2", "link_3", "link_4", "link_5", "link_6",
                                               "gripper_base", "finger_left", "finger_right"}
     proc = subprocess.run([sys.executable, "-m", "twincell.cli", "eval", "--task", "button_press", "--collision-checks",
-                           "4"], capture_output=True, text=True)
+                           "4", "--speed-limit"], capture_output=True, text=True)
     assert proc.returncode != 0 and "add --kinematic" in proc.stderr and "Traceback" not in proc.stderr

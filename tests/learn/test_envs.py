@@ -8,7 +8,7 @@ import pytest
 
 from learn.envs import ENV_IDS, EnvConfig, TwinCellEnv  # importing learn.envs registers the ids
 from learn.fast_env import FastVecEnv
-from learn.kinematic_cell import KinematicCell
+from learn.kinematic_cell import CellFidelity, KinematicCell
 from planning.control import OBS_DIM, RL_FLOOR, rl_goal_batch
 from planning.scripted import PlannerObservation, ScriptState, resync, scripted_step
 from planning.transforms import down_pose
@@ -162,7 +162,7 @@ def test_collision_checks_along_the_step_see_a_gripper_pass_through_the_plate():
 
     seen = {}
     for checks in (1, 4):
-        cell = KinematicCell("button_press", 1, collision_checks=checks)
+        cell = KinematicCell("button_press", 1, fidelity=CellFidelity(collision_checks=checks))
         cell.reset(np.ones(1, bool), np.zeros(1, int))
         cell.start[0] = cell.low[0] = cell.high[0] = (0.35, 0.0, 0.15)  # the plate stands still at the TCP's height
         cell.vel[0] = 0.0
@@ -171,8 +171,36 @@ def test_collision_checks_along_the_step_see_a_gripper_pass_through_the_plate():
             assert abs(cell.observe().tcp_pose[0, 1, 3] - y) < 1e-6 and cell.observe().d_ro[0] > 0.05
         seen[checks] = bool(cell.observe().collided[0])
     assert seen == {1: False, 4: True}
-    with pytest.raises(ConfigError, match="collision checks"):
-        KinematicCell("button_press", 1, collision_checks=0)
+    with pytest.raises(ConfigError, match="collision-checks"):
+        CellFidelity(collision_checks=0)
+
+
+def test_speed_limit_moves_the_joints_as_the_twins_joint_motion_does():
+    """A goal 25 cm away and turned by 90 degrees is several steps' joint travel: with ``speed_limit`` the cell's
+    joints take the twin's path to it (``JointMotion`` at the rated speeds, the arm where it was commanded), no joint
+    faster than its rated speed; without, the arm is there in one step."""
+    from planning.control import MAX_JOINT_STEP, JointMotion
+    from planning.transforms import down_pose
+
+    goal = down_pose(np.array([0.40, 0.20, 0.20]), yaw=np.pi / 2)
+    paths = {}
+    for limit in (False, True):
+        cell = KinematicCell("button_press", 1, obstacle=None, fidelity=CellFidelity(speed_limit=limit))
+        cell.reset(np.ones(1, bool), np.zeros(1, int))
+        path = [cell.q[0].copy()]
+        for _ in range(12):
+            cell.step(np.ones(1, bool), goal[None], np.ones(1, bool))
+            path.append(cell.q[0].copy())
+        paths[limit] = np.array(path)
+    motion, q, twin = JointMotion(), paths[True][0], [paths[True][0]]
+    for _ in range(12):
+        q = motion.command(goal, q, tcp_z=float(goal[2, 3]))
+        twin.append(q)
+    steps = np.abs(np.diff(paths[True], axis=0))
+    assert np.all(steps <= MAX_JOINT_STEP + 1e-12) and np.any(np.isclose(steps[0], MAX_JOINT_STEP))
+    assert np.allclose(paths[True], twin, atol=1e-6)
+    assert np.allclose(paths[True][-1], paths[False][1], atol=1e-6)  # the same solution, reached in several steps
+    assert np.any(np.abs(paths[False][1] - paths[False][0]) > MAX_JOINT_STEP)
 
 
 def test_fast_vec_env_counts_cell_steps_and_reports_outcomes():

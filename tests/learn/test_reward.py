@@ -43,11 +43,29 @@ def test_phase_rewards_and_total_scaled_by_alpha():
     assert t.total == pytest.approx(0.5 * by_hand)
 
 
+def test_step_cost_is_paid_every_step_scaled_by_alpha_and_absent_by_default():
+    """Not the paper's term: -step_cost on every step, in every stage, under α; the default leaves Eq. 9 as it is,
+    and a policy header names it only where it is set."""
+    from learn.envs import EnvConfig
+
+    stages, d_gt = np.array([1, 2, 3]), np.array([0.1, 0.2, 0.0])
+    plain = reward_terms(stages, d_gt, 0.5, 1.0, step_events(stages, stages, False), D_F)
+    costly = reward_terms(stages, d_gt, 0.5, 1.0, step_events(stages, stages, False), D_F,
+                          RewardConfig(alpha=0.5, step_cost=0.25))
+    assert np.array_equal(plain.r_t, np.zeros(3)) and np.allclose(costly.r_t, -0.25)
+    assert np.allclose(costly.total, 0.5 * (plain.total - 0.25))
+    assert "step_cost" not in EnvConfig().to_dict()["reward"]
+    flat = EnvConfig(reward=RewardConfig(step_cost=0.25)).to_dict()
+    assert flat["reward"]["step_cost"] == 0.25 and EnvConfig.from_dict(flat).reward.step_cost == 0.25
+
+
 def test_bad_parameters_are_refused():
     with pytest.raises(ConfigError, match="lambda1"):
         RewardConfig(lambda1=0.0)
     with pytest.raises(ConfigError, match="alpha"):
         RewardConfig(alpha="big")
+    with pytest.raises(ConfigError, match="step_cost.*--step-cost"):
+        RewardConfig(step_cost=-0.1)
     with pytest.raises(ConfigError, match="stage"):
         reward_terms(4, 0.0, 0.0, 1.0, StepEvents(), D_F)
 

@@ -70,19 +70,23 @@ def test_the_sweeps_hyper_parameters_change_the_training_and_are_recorded(tmp_pa
         TrainConfig(env=env, learning_rate=2.0)
 
 
-def test_collision_checks_are_recorded_where_set_and_only_the_kinematic_cell_takes_them(tmp_path):
+def test_cell_fidelity_is_recorded_where_set_and_only_the_kinematic_cell_takes_it(tmp_path):
     import pytest
 
+    from learn.kinematic_cell import CellFidelity
     from learn.policy import load_policy
     from twincell.errors import ConfigError
 
     env = EnvConfig(spec=CellSpec(task="button_press"))
-    swept = train(TrainConfig(env=env, steps=4096, seed=1, n_envs=16, rollout=2048, collision_checks=4),
+    faithful = CellFidelity(collision_checks=4, speed_limit=True)
+    swept = train(TrainConfig(env=env, steps=4096, seed=1, n_envs=16, rollout=2048, fidelity=faithful),
                   tmp_path / "swept", progress=False)
     plain = train(TrainConfig(env=env, steps=4096, seed=1, n_envs=16, rollout=2048), tmp_path / "plain", progress=False)
-    assert swept["collision_checks"] == 4 and load_policy(swept["policy"], "button_press").meta["collision_checks"] == 4
-    assert "collision_checks" not in plain and "collision_checks" not in load_policy(plain["policy"], "button_press").meta
+    meta = load_policy(swept["policy"], "button_press").meta
+    assert swept["collision_checks"] == meta["collision_checks"] == 4 and swept["speed_limit"] is meta["speed_limit"] is True
+    plain_meta = load_policy(plain["policy"], "button_press").meta
+    assert not {"collision_checks", "speed_limit"} & (set(plain) | set(plain_meta))
     with pytest.raises(ConfigError, match="collision-checks"):
-        TrainConfig(env=env, collision_checks=0)
-    with pytest.raises(ConfigError, match="kinematic cell"):
-        TrainConfig(env=env, backend="twin", n_envs=2, collision_checks=4)
+        CellFidelity(collision_checks=0)
+    with pytest.raises(ConfigError, match="--collision-checks 4 --speed-limit .*kinematic cell"):
+        TrainConfig(env=env, backend="twin", n_envs=2, fidelity=faithful)

@@ -1,7 +1,7 @@
 """``twincell eval``: a policy in the SAPIEN twin, with the paper's metrics (Table 2).
 
     twincell eval --task pick_place --episodes 200 --json
-    twincell eval --task button_press --motion 3d --policy P --kinematic --collision-checks 4   # the training cell
+    twincell eval --task button_press --motion 3d --policy P --kinematic --speed-limit   # the training cell
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import argparse
 import json
 
 from twincell.verbs.options import add_task_option, positive
-from twincell.verbs.train import add_env_options, env_config
+from twincell.verbs.train import add_env_options, add_fidelity_options, cell_fidelity, env_config
 
 HELP = "evaluate a policy in the SAPIEN twin with the paper's metrics (Table 2)"
 
@@ -23,8 +23,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--workers", type=positive, default=2, help="evaluation processes (default 2)")
     p.add_argument("--kinematic", action="store_true",
                    help="in the kinematic training cell instead (seconds, not minutes; with the links the collisions hit)")
-    p.add_argument("--collision-checks", type=positive, default=1, metavar="K",
-                   help="with --kinematic: collision tests along each control step (as twincell train)")
+    add_fidelity_options(p, who="with --kinematic")
     p.add_argument("--json", action="store_true")
     add_env_options(p)
     return p
@@ -36,12 +35,13 @@ def run(args: argparse.Namespace) -> int:
     from twincell.errors import ConfigError
 
     policy = args.policy or shipped_policy(args.task)
-    if args.collision_checks != 1 and not args.kinematic:
-        raise ConfigError("--collision-checks is the kinematic cell's: add --kinematic (the twin's contacts see the "
-                          "whole step)")
+    fidelity = cell_fidelity(args)
+    if fidelity.header() and not args.kinematic:
+        raise ConfigError(f"{' '.join(fidelity.flags())}: the kinematic cell's fidelity to the twin; add --kinematic, "
+                          "or leave them out to evaluate in the twin")
     if args.kinematic:
         result = evaluate_kinematic(policy, env_config(args), episodes=args.episodes, seed=args.seed,
-                                    collision_checks=args.collision_checks)
+                                    fidelity=fidelity)
     else:
         result = evaluate(policy, env_config(args), episodes=args.episodes, seed=args.seed,
                           workers=args.workers, progress=not args.json)

@@ -20,6 +20,9 @@ def add_env_options(p: argparse.ArgumentParser) -> None:
     """The environment's options, shared with ``eval``."""
     add_planner_options(p, modes=ENV_MODES)
     p.add_argument("--reward-factor", type=float, default=1.0, help="reward factor α (default 1)")
+    p.add_argument("--step-cost", type=float, default=0.0,
+                   help="not the paper's: a reward of -COST every cell step (default 0), against waiting where it is "
+                        "safe (learn.reward)")
     p.add_argument("--action", choices=("step", "waypoint"), default="step",
                    help="step: the paper's action, a step of at most D_S; waypoint: a waypoint up to 10 cm away that "
                         "the straight-line planner reaches in up to 3 steps (Luijckers et al., the Improved PPO baseline)")
@@ -31,8 +34,24 @@ def env_config(args: argparse.Namespace):
     from learn.envs import EnvConfig
     from learn.reward import RewardConfig
 
-    return EnvConfig(spec=cell_spec(args), planner=planner_params(args), reward=RewardConfig(alpha=args.reward_factor),
+    return EnvConfig(spec=cell_spec(args), planner=planner_params(args), reward=RewardConfig(alpha=args.reward_factor, step_cost=args.step_cost),
                      action=args.action)
+
+
+def add_fidelity_options(p: argparse.ArgumentParser, who: str = "kinematic backend") -> None:
+    """The kinematic cell's fidelity to the twin (``learn.kinematic_cell.CellFidelity``), shared with ``eval``."""
+    p.add_argument("--collision-checks", type=int, default=1, metavar="K",
+                   help=f"{who}: collision tests along each control step's way (default 1: at its end)")
+    p.add_argument("--speed-limit", action="store_true",
+                   help=f"{who}: joints at most their rated speed a step, as in the twin (default: at each IK "
+                        "solution at once)")
+
+
+def cell_fidelity(args: argparse.Namespace):
+    """The ``CellFidelity`` of parsed fidelity options."""
+    from learn.kinematic_cell import CellFidelity
+
+    return CellFidelity(collision_checks=args.collision_checks, speed_limit=args.speed_limit)
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -46,8 +65,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--n-envs", type=int, default=0, help="parallel environments (default 64 kinematic, 2 twin)")
     p.add_argument("--shards", type=int, default=1,
                    help="kinematic backend: split the cells over this many processes (2 uses both cores)")
-    p.add_argument("--collision-checks", type=int, default=1, metavar="K",
-                   help="kinematic backend: collision tests along each control step's way (default 1: at its end)")
+    add_fidelity_options(p)
     p.add_argument("--init", help="policy file to start from (e.g. a kinematic pre-training, fine-tuned in the twin)")
     p.add_argument("--learning-rate", type=float, help="initial learning rate (default 3e-4; PPO's decays to 0)")
     p.add_argument("--ent-coef", type=float, help="entropy coefficient (default: PPO 0, SAC auto)")
@@ -63,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
 
     config = TrainConfig(env=env_config(args), algo=args.algo, steps=args.steps, seed=args.seed,
                          backend=args.backend, n_envs=args.n_envs if args.n_envs else (64 if args.backend == "kinematic" else 2),
-                         init=args.init, shards=args.shards, collision_checks=args.collision_checks,
+                         init=args.init, shards=args.shards, fidelity=cell_fidelity(args),
                          learning_rate=args.learning_rate, ent_coef=args.ent_coef, rollout=args.rollout)
     summary = train(config, args.output, progress=not args.json, command="twincell " + " ".join(sys.argv[1:]))
     if args.json:
