@@ -367,6 +367,14 @@ def _cell_hash(stages: list[list[str]], evaluate: list[str]) -> str:
     return hashlib.sha256(json.dumps([stages, evaluate]).encode()).hexdigest()[:16]
 
 
+def eval_planner() -> dict:
+    """The planner defaults an evaluation without planner flags runs on (when the policy is asked rests on them): a
+    cell records them, since its cache key is its commands and the defaults may change under them."""
+    from planning.adaptive import TASK_ZONE, ZONE_FLOOR
+
+    return {"task_zone": TASK_ZONE, "zone_floor": ZONE_FLOOR}
+
+
 def train_eval_cell(stages: list[list[str]], evaluate: list[str]) -> dict:
     """One cell: each ``twincell train ARGS`` stage in a run folder of its own (a later stage continues from the one
     before, ``--init``), then ``twincell eval ARGS --policy`` of the last (all with --json)."""
@@ -388,6 +396,7 @@ def train_eval_cell(stages: list[list[str]], evaluate: list[str]) -> dict:
         policy = run / "policy.policy"
     evaluation = call(evaluate + ["--policy", str(policy)])
     record = {"train": commands, "eval": " ".join(["twincell", *evaluate]), "revision": _revision(),
+              "planner": eval_planner(),
               "cell_steps": sum(s["cell_steps"] for s in summaries),
               "wall_clock_s": round(sum(s["wall_clock_s"] for s in summaries), 1),
               "evaluation": {k: evaluation[k] for k in ("episodes", "success_rate", "success_se", "collision_rate",
@@ -499,6 +508,23 @@ def _seed_cells() -> dict[str, tuple[list[str], list[str]]]:
     return cells
 
 
+def _planners_said(cells: dict, shipped: dict) -> str:
+    """Which planner defaults the evaluations ran on (a cell records them since 2026-12-24; before, the task zone was
+    0.15 m with D_F as its floor)."""
+    def said(p: dict | None) -> str:
+        return ("task zone 0.15 m, floor D_F (0.18 m)" if p is None
+                else f"task zone {p['task_zone']} m, floor {p['zone_floor']} m")
+
+    by: dict[str, list[str]] = {}
+    for name, cell in cells.items():
+        by.setdefault(said(cell.get("planner")), []).append(name)
+    for task, entry in shipped.items():
+        ev = entry.get("evaluation", {})
+        by.setdefault(said(ev if "zone_floor" in ev else None), []).append(f"{task} shipped")
+    return "Evaluated on the planner's defaults of their day: " + "; ".join(
+        f"{p}: {', '.join(sorted(names))}" for p, names in sorted(by.items())) + "."
+
+
 def _seeds_render(result: dict, out: Path) -> str:
     shipped = _manifest("adaptive_ppo")
     lines = ["Adaptive PPO trained by each task's manifest recipe (300k cell steps in the kinematic cell; pick_place "
@@ -522,6 +548,7 @@ def _seeds_render(result: dict, out: Path) -> str:
                      f"| {paper:.1%} |")
     revisions = sorted({c.get("revision", "not recorded") for c in result["cells"].values()})
     lines += ["", f"Cells trained at revision {', '.join(revisions)}." if revisions else ""]
+    lines += ["", _planners_said(result["cells"], shipped)]
     lines += ["", "Where the mean over seeds falls short of the paper: " + (", ".join(short) if short else "nowhere") +
               (" (of the tasks whose seeds are all trained)" if len(result["cells"]) < len(_seed_cells()) else "") + "."]
     return "\n".join(lines + _missing(result, _seed_cells()))
@@ -540,12 +567,15 @@ TABLE4_ROWS = "table4_rows"
 
 def _table4_rows() -> dict[tuple[str, str], dict]:
     """Each row's inputs, by (task, motion)."""
+    from dataclasses import asdict
+
     from twin.distance import ROBOT_VERTICES
+    from twincell.spec import PlannerParams
 
     manifest = _sha(_manifest_path("adaptive_ppo"))
-    # The robot's key vertices are an input: the session's D_ro (when the policy takes over) rests on them.
+    # The robot's key vertices and the session's planner settings are inputs: when the policy takes over rests on them.
     return {(task, motion): {"manifest": manifest, "episodes": 30, "seed": 0, "task": task, "motion": motion,
-                             "robot_vertices": ROBOT_VERTICES[motion],
+                             "robot_vertices": ROBOT_VERTICES[motion], "planner": asdict(PlannerParams()),
                              "command": f"python bench/bench_closed_loop.py --episodes 30 --tasks {task} --motions {motion}"}
             for task in TASKS for motion in TABLE4_MOTIONS}
 
@@ -585,8 +615,11 @@ def _table4_compute(inputs: dict, train: bool = False) -> dict:
 
 
 def _table4_render(result: dict, out: Path) -> str:
+    from planning.adaptive import TASK_ZONE
+
     lines = ["Live sessions on the Zenoh bus, lockstep, perception of 640×480 noisy frames in the loop, the shipped 1D "
-             "policies with the task zone; 30 episodes a row. The paper's is its physical cell.", "",
+             f"policies with the planner's defaults (`twincell.spec.PlannerParams`: the task zone {TASK_ZONE} m, "
+             "everywhere in reach); 30 episodes a row. The paper's is its physical cell.", "",
              "| task | motion | success | overtime | collision | mean time (s) | paper: success, overtime, collision, time |",
              "|---|---|---|---|---|---|---|"]
     misses = []
@@ -605,7 +638,7 @@ def _table4_render(result: dict, out: Path) -> str:
     if result.get("revisions"):
         lines += ["", f"Rows computed at revision {', '.join(result['revisions'])}, each cached in `docs/paper/"
                       f"{TABLE4_ROWS}/` by its inputs (the policies' manifest, the episodes and seed, the task and motion, "
-                      "the robot's key vertices)."]
+                      "the robot's key vertices, the planner's settings: D_T, D_F, D_S, the task zone)."]
     return "\n".join(lines)
 
 

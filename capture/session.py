@@ -248,8 +248,9 @@ def run_session(config: SessionConfig, progress=print, on_running=None) -> dict:
     node_bus = BusConfig(cell=config.cell, connect=(hub, *connect), zenoh_config=config.zenoh_config).to_dict()
     p = config.planner
     # The log's planner record: D_F and the joint speed cap only where they are not the defaults, so that
-    # logs of the default planner read as they always have.
-    planner = {"mode": p.mode, "d_t": p.d_t, "d_s": p.d_s, "task_zone": p.task_zone, "policy": config.policy,
+    # logs of the default planner read as they always have; the zone's floor always (a log without it ran on D_F).
+    planner = {"mode": p.mode, "d_t": p.d_t, "d_s": p.d_s, "task_zone": p.task_zone, "zone_floor": p.zone_floor,
+               "policy": config.policy,
                **({"d_f": p.d_f} if p.d_f != PlannerParams().d_f else {}),
                **({"joint_speed_cap": p.joint_speed_cap} if p.joint_speed_cap else {})}
     spec = config.spec

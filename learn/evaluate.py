@@ -84,7 +84,7 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
 
     from learn.kinematic_cell import CellFidelity, KinematicCell
     from learn.policy import load_policy
-    from planning.adaptive import DroHistory, drives_geometry, switch_distance
+    from planning.adaptive import DroHistory, drives_geometry, switch_distance, zone_floor_at
     from planning.control import GeometryController, observation_batch, rl_goal_batch
     from planning.stages import Stage
 
@@ -112,7 +112,8 @@ def evaluate_kinematic(policy_path: str | Path, config: EnvConfig, episodes: int
         action = np.clip(action, -1, 1)
         goal, grip = rl_goal_batch(s.tcp_pose, action, p.d_s, cell.grasp_task & (s.stage == Stage.EXECUTING), s.d_gt,
                                    floor=p.mode != "pure")
-        d_switch = switch_distance(p.d_t, s.stage, s.d_gt, s.d_gp, p.d_f, p.task_zone, d_ro.closing())
+        d_switch = switch_distance(p.d_t, s.stage, s.d_gt, s.d_gp,
+                                   zone_floor_at(s.tcp_pose[:, 2, 3], p.zone_floor, p.d_f), p.task_zone, d_ro.closing())
         geometry = drives_geometry(p.mode, s.d_ro, d_switch)
         for i in np.flatnonzero(geometry & ~done):
             goal[i], grip[i], _ = controllers[i].command_from(s.tcp_pose[i], s.grasp_pose[i], s.goal_position[i],

@@ -15,7 +15,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from learn.envs import TRAIN_SEED_LIMIT, EnvConfig
 from learn.kinematic_cell import BatchState, CellFidelity, KinematicCell
 from learn.reward import reward_terms
-from planning.adaptive import DroHistory, drives_geometry, switch_distance
+from planning.adaptive import DroHistory, drives_geometry, switch_distance, zone_floor_at
 from planning.control import (ACT_DIM, OBS_DIM, WAYPOINT_REACH, WAYPOINT_STEPS, GeometryController, observation_batch,
                               rl_goal_batch, toward_batch)
 from planning.stages import Stage, step_events
@@ -87,7 +87,8 @@ class FastVecEnv(_WholeVecEnv):
             return state
         while True:
             p = self.config.planner
-            d_switch = switch_distance(p.d_t, state.stage, state.d_gt, state.d_gp, p.d_f, p.task_zone,
+            d_switch = switch_distance(p.d_t, state.stage, state.d_gt, state.d_gp,
+                                       zone_floor_at(state.tcp_pose[:, 2, 3], p.zone_floor, p.d_f), p.task_zone,
                                        self.d_ro.closing())
             geo = rows & ~self._finished(state) & drives_geometry(p.mode, state.d_ro, d_switch)
             if not geo.any():

@@ -81,6 +81,17 @@ def eval_flags(method: str) -> list[str]:
     return flags
 
 
+def evaluate_shipped(task: str, policy: Path, episodes: int, method: str, cell: list[str]) -> dict:
+    """``twincell eval`` of a shipped file as its method runs, with the planner's defaults; the task zone and its
+    floor in force are recorded beside the figures, since they set when an adaptive method's policy is asked
+    (``planning.adaptive``)."""
+    from planning.adaptive import TASK_ZONE, ZONE_FLOOR
+
+    evaluation = twincell_json(["eval", "--task", task, "--policy", str(policy), "--episodes", str(episodes),
+                                *eval_flags(method), *cell, "--json"])
+    return {**evaluation, "task_zone": TASK_ZONE, "zone_floor": ZONE_FLOOR}
+
+
 def _package(task: str, method: str, stages: list[dict], commands: list[str], command: str, final: Path,
              episodes: int, twin_stage: bool, cell: list[str] = (), evaluated: Path | None = None) -> dict:
     """Copy a trained policy (and its learning curve) into the method's folder, evaluate it in the twin (in the
@@ -92,10 +103,8 @@ def _package(task: str, method: str, stages: list[dict], commands: list[str], co
     curve = final.parent / "learning_curve.csv"
     if curve.is_file():  # Fig. 9 and Fig. 13 plot these
         thin_curve(curve, folder / f"{task}_learning_curve.csv")
-    mode = eval_flags(method)
     if evaluated is None:
-        evaluation = twincell_json(["eval", "--task", task, "--policy", str(shipped), "--episodes", str(episodes), *mode,
-                                    *cell, "--json"])
+        evaluation = evaluate_shipped(task, shipped, episodes, method, cell)
     else:
         evaluation = _evaluation_of(evaluated, final, task, episodes)
     first = stages[0]
@@ -216,12 +225,12 @@ def main() -> None:
     cell = _cell(args.obstacle, args.motion)
     for task in tasks:
         if args.eval_only:
+            if task not in manifest.get("policies", {}):
+                raise SystemExit(f"ship: --eval-only: {path} ships no {task} policy; it ships "
+                                 f"{', '.join(manifest.get('policies', {})) or 'none'}")
             entry = manifest["policies"][task]
-            mode = eval_flags(args.method)
-            evaluation = twincell_json(["eval", "--task", task, "--policy",
-                                        str(method_dir(args.method, scenario) / entry["file"]), "--episodes",
-                                        str(args.episodes), *mode, *cell, "--json"])
-            entry["evaluation"] = evaluation
+            entry["evaluation"] = evaluate_shipped(task, method_dir(args.method, scenario) / entry["file"],
+                                                   args.episodes, args.method, cell)
             entry["reproducible"] = reproducibility(entry["cell_steps_by_stage"].get("twin", 0) > 0)
         elif args.run:
             entry = ship_run(task, args.method, Path(args.run), args.episodes, scenario,

@@ -358,7 +358,7 @@ def train_and_evaluate(spec: TrialSpec) -> dict:
     for task in spec.tasks:
         env = EnvConfig(spec=CellSpec(task=task, obstacle=spec.obstacle, motion=spec.motion),
                         planner=PlannerParams(d_t=spec.params["D_T"], d_f=spec.params["D_F"], d_s=spec.params["D_S"],
-                                              task_zone=zone_of(spec)))
+                                              task_zone=zone_of(spec), zone_floor=spec.params["D_F"]))
         config = TrainConfig(env=env, steps=spec.steps, seed=spec.seed, n_envs=spec.n_envs,
                              checkpoint_every=spec.steps + 1, init=spec.init.get(task))
         summary = train(config, Path(spec.out_dir) / task, progress=spec.progress, command="twincell tune")

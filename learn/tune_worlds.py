@@ -142,7 +142,9 @@ def evaluate_world(ref: str, params: dict[str, float], task_zone: float | None =
 
     world, settings = _world(ref)
     loop, loaded = _loop(settings, policy)
-    changes = {"d_t": params["D_T"], "d_f": params["D_F"], "d_s": params["D_S"]}
+    # D_F is the zone's floor too, as it was before the two were told apart: a logged world's policy is fixed, so the
+    # reward's D_F alone would change nothing the study measures.
+    changes = {"d_t": params["D_T"], "d_f": params["D_F"], "zone_floor": params["D_F"], "d_s": params["D_S"]}
     task_zone = params.get("task_zone", task_zone)  # a study that tunes the zone's radius names it per trial
     if task_zone is not None:
         changes["task_zone"] = task_zone

@@ -5,13 +5,25 @@ also approaches and manipulates; ours only avoids (it may not lower the gripper 
 ``planning.control.RL_FLOOR``), so with D_ro ≤ D_T the gripper never reached a target that a slowly
 drifting plate kept within D_T of it (the 2D overtimes). The task zone closes that gap: within
 ``task_zone`` metres of where the stage's manipulation happens (the grasp while approaching and
-manipulating, D_gt; the goal while executing, D_gp) the switch distance is the reward's safety distance
-D_F instead of D_T, i.e. the straight line is kept there until the obstacle is as close as the policy
-was trained to be penalised for (Eq. 11). ``task_zone = 0`` is the paper's rule.
+manipulating, D_gt; the goal while executing, D_gp) the switch distance is the zone's floor instead of D_T,
+i.e. the straight line is kept there until the obstacle is about as close as the policy was trained to be
+penalised for (D_F of Eq. 11, 0.18 m). The floor was D_F until 2026-12-24; since, it is ZONE_FLOOR (0.15 m, near
+the BO study's D_F of 0.148 m) where the policy may move freely and D_F where it may only rise (the TCP below
+``planning.control.RL_FLOOR``, pushing a cube or at a grasp), which needs the room: with 0.15 m there too,
+cube_push 1D lost 99.0% → 97.0% in the twin, the arm handed over too late to rise out of a lingering plate's way.
+``task_zone = 0`` is the paper's rule.
 
 An obstacle closing in at speed v gets v·CLOSING_HORIZON more (up to D_T): at the grasp the arm is
 low among the fixtures, where the policy may only rise straight up, and it must hand over while there
 is still time to leave the plate's path (a plate coming at 10 cm/s hands over at D_T as before).
+
+The default zone, TASK_ZONE, is wider than any distance in the cell's workspace, so the rule holds everywhere: the
+policy is asked when an obstacle within D_T is closing in (or within the floor), not when one merely passes nearby
+or moves away, which is where the policy had hovered (pick_place 1D, shipped policy, speed-limited kinematic cell,
+200 episodes: 356 steps a success with a 0.15 m zone, 228.5 with the zone everywhere, success 99.5% → 100%; 203
+with the floor below D_F where the policy may move freely, 100%; in the twin 456, 252 and 218; README). The arm's
+own approach counts as closing (D_ro is relative): a straight line toward a still plate hands over at the floor
+plus a second of the approach, at most D_T.
 """
 
 from __future__ import annotations
@@ -20,12 +32,16 @@ from enum import Enum
 
 import numpy as np
 
+from planning.control import RL_FLOOR
 from planning.stages import Stage
 from planning.zu3 import CONTROL_PERIOD
 
-__all__ = ["Mode", "switch_distance", "drives_geometry", "DroHistory", "TASK_ZONE", "CLOSING_HORIZON"]
+__all__ = ["Mode", "switch_distance", "zone_floor_at", "drives_geometry", "DroHistory", "TASK_ZONE", "ZONE_FLOOR",
+           "CLOSING_HORIZON"]
 
-TASK_ZONE = 0.15  # m: the task zone's radius about the grasp (stages 1-2) or the goal (stage 3)
+TASK_ZONE = 1.5  # m: the task zone's radius about the grasp (stages 1-2) or the goal (stage 3); 1.5: everywhere
+# (the workspace box spans 1.19 m corner to corner; until 2026-12-24 the default was 0.15 m, as those logs record)
+ZONE_FLOOR = 0.15  # m: the task zone's switch distance for an obstacle not closing in, the TCP above RL_FLOOR
 CLOSING_HORIZON = 1.0  # s: how far ahead the task zone looks at an obstacle closing in
 CLOSING_WINDOW = 6  # control steps of D_ro its closing speed is fitted over (0.3 s at 20 Hz)
 
@@ -35,14 +51,21 @@ class Mode(str, Enum):
     RL = "rl"
 
 
-def switch_distance(d_t: float, stage=0, d_gt=np.inf, d_gp=np.inf, d_f: float = 0.18, task_zone: float = 0.0,
-                    closing=0.0):
-    """The switch distance in force: D_T, or D_F + ``closing``·CLOSING_HORIZON (at most D_T) within
+def switch_distance(d_t: float, stage=0, d_gt=np.inf, d_gp=np.inf, floor: float = ZONE_FLOOR,
+                    task_zone: float = 0.0, closing=0.0):
+    """The switch distance in force: D_T, or ``floor`` + ``closing``·CLOSING_HORIZON (at most D_T) within
     ``task_zone`` of the stage's manipulation point; ``closing`` is the speed (m/s, >= 0) at which D_ro
     is falling. Broadcasts over arrays of stages and distances (many cells at once)."""
     d_task = np.where(np.asarray(stage) >= Stage.EXECUTING, d_gp, d_gt)
     near = d_task < task_zone
-    out = np.where(near, np.minimum(d_t, d_f + np.maximum(0.0, closing) * CLOSING_HORIZON), d_t)
+    out = np.where(near, np.minimum(d_t, floor + np.maximum(0.0, closing) * CLOSING_HORIZON), d_t)
+    return float(out) if out.ndim == 0 else out
+
+
+def zone_floor_at(tcp_z, zone_floor: float, d_f: float):
+    """The zone's floor in force for a TCP at height ``tcp_z`` (m; broadcasts): ``zone_floor`` where the policy
+    may move freely, the larger of it and D_F below ``RL_FLOOR``, where it may only rise."""
+    out = np.where(np.asarray(tcp_z) < RL_FLOOR, max(zone_floor, d_f), zone_floor)
     return float(out) if out.ndim == 0 else out
 
 

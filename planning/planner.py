@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from planning.adaptive import DroHistory, Mode, drives_geometry, switch_distance
+from planning.adaptive import DroHistory, Mode, drives_geometry, switch_distance, zone_floor_at
 from planning.control import CellView, GeometryController, JointMotion, rl_goal
 from planning.stages import GRASP_TASKS
 
@@ -34,7 +34,8 @@ class AdaptivePlanner:
         force for it: D_T, or less within the task zone (``planning.adaptive``)."""
         p = self.params
         self.d_ro.push(view.d_ro)
-        return switch_distance(p.d_t, view.stage, view.d_gt, view.d_gp, p.d_f, p.task_zone,
+        floor = zone_floor_at(view.tcp_pose[2, 3], p.zone_floor, p.d_f)
+        return switch_distance(p.d_t, view.stage, view.d_gt, view.d_gp, floor, p.task_zone,
                                float(self.d_ro.closing()[0]))
 
     def mode(self, view: CellView, d_switch: float) -> Mode:

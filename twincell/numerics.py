@@ -7,7 +7,8 @@ supported CPU has:
 
 - glibc's libm: no FMA variants of sin, cos, exp, log, atan, pow (``GLIBC_TUNABLES``);
 - numpy: its ufunc loops and reductions at the wheel's baseline, x86-64-v2 (``NPY_DISABLE_CPU_FEATURES``;
-  numpy 2.4 names dispatch *groups*, and silently ignores the feature names older numpys took);
+  numpy 2.4 names dispatch *groups* and ignores the feature names older numpys took, so both are listed: with
+  the groups alone numpy 2.0 kept its AVX-512 loops, and a golden diverged in its last bit on an AVX-512 CPU);
 - OpenBLAS (numpy's and scipy's): the Nehalem kernels, one thread;
 - torch: ATen's default (non-vectorised) kernels, MKL's conditional numerical reproducibility in its
   SSE2-compatible mode, oneDNN at SSE4.1, one thread;
@@ -46,7 +47,10 @@ PROFILE = "twincell-numerics/1"
 #: Variables read at start-up by glibc, numpy, OpenBLAS, MKL, oneDNN, ATen and Mesa.
 PROFILE_ENV: Mapping[str, str] = {
     "GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX2,-FMA,-FMA4",
-    "NPY_DISABLE_CPU_FEATURES": "X86_V3,X86_V4,AVX512_ICL,AVX512_SPR",
+    # numpy >= 2.4's dispatch groups, then the feature names of the numpys before (2.0, the declared floor): each
+    # ignores the other's names (with an ImportWarning, hidden by default).
+    "NPY_DISABLE_CPU_FEATURES": "X86_V3,X86_V4,AVX512_ICL,AVX512_SPR,FMA3,AVX2,AVX512F,AVX512CD,AVX512_KNL,"
+                                "AVX512_KNM,AVX512_SKX,AVX512_CLX,AVX512_CNL",
     "OPENBLAS_CORETYPE": "Nehalem",
     "OPENBLAS_NUM_THREADS": "1",
     "OMP_NUM_THREADS": "1",

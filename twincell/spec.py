@@ -10,14 +10,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from planning.adaptive import TASK_ZONE
+from planning.adaptive import TASK_ZONE, ZONE_FLOOR
 from planning.stages import GRASP_TASKS, TASK_NAMES
 from planning.zu3 import CONTROL_HZ, CONTROL_PERIOD
 from twin.obstacle import MOTIONS, OBSTACLE_SHAPES
 from twincell.errors import ConfigError, UnknownNameError
 
 __all__ = ["TASK_NAMES", "GRASP_TASKS", "OBSTACLE_NAMES", "MOTION_NAMES", "PLANNER_MODES", "D_T", "D_F", "D_S",
-           "TASK_ZONE", "MAX_STEPS", "DISTANCE_NOISE", "CONTROL_HZ", "CONTROL_PERIOD", "CellSpec", "PlannerParams"]
+           "TASK_ZONE", "ZONE_FLOOR", "MAX_STEPS", "DISTANCE_NOISE", "CONTROL_HZ", "CONTROL_PERIOD", "CellSpec",
+           "PlannerParams"]
 
 OBSTACLE_NAMES = tuple(OBSTACLE_SHAPES)
 MOTION_NAMES = MOTIONS
@@ -63,8 +64,10 @@ class CellSpec:
 class PlannerParams:
     """The adaptive planner's parameters (the BO tuner's search space is D_T, D_F and D_S). ``mode``:
     adaptive, pure or geometry. ``task_zone``: the radius about the stage's manipulation point within
-    which the switch distance is D_F, more for an obstacle closing in (``planning.adaptive``; 0: the
-    paper's switch on D_T alone). ``joint_speed_cap``: the fastest any joint may be commanded, rad/s (0:
+    which the switch distance is ``zone_floor``, more for an obstacle closing in (``planning.adaptive``; 0: the
+    paper's switch on D_T alone). ``zone_floor`` is not D_F, the reward's safety distance (Eq. 11), which training
+    uses, though D_F is the floor where the policy may only rise (``planning.adaptive.zone_floor_at``); the two were
+    one until 2026-12-24. ``joint_speed_cap``: the fastest any joint may be commanded, rad/s (0:
     each joint's rated speed, as the twin runs): a real controller's servo limit may be lower
     (``capture.robots.jaka.driver.PLANNER_JOINT_SPEED_CAP`` for a JAKA arm)."""
 
@@ -73,12 +76,13 @@ class PlannerParams:
     d_f: float = D_F
     d_s: float = D_S
     task_zone: float = TASK_ZONE
+    zone_floor: float = ZONE_FLOOR
     joint_speed_cap: float = 0.0
 
     def __post_init__(self) -> None:
         if self.mode not in PLANNER_MODES:
             raise UnknownNameError("planner mode", self.mode, PLANNER_MODES)
-        for name in ("d_t", "d_f", "d_s", "task_zone", "joint_speed_cap"):
+        for name in ("d_t", "d_f", "d_s", "task_zone", "zone_floor", "joint_speed_cap"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ConfigError(f"planner {name} must be a number, got {value!r}")
@@ -91,6 +95,9 @@ class PlannerParams:
         if not 0 <= self.task_zone < 2:
             raise ConfigError(f"task_zone must be a radius in metres in [0, 2) (0: the paper's switch), "
                               f"got {self.task_zone!r}")
+        if not 0 < self.zone_floor < 2:
+            raise ConfigError(f"zone_floor (--zone-floor) must be a distance in metres in (0, 2), got "
+                              f"{self.zone_floor!r}")
         if not 0 <= self.joint_speed_cap < 10:
             raise ConfigError(f"joint_speed_cap must be a joint speed in rad/s in [0, 10) (0: the rated speeds), "
                               f"got {self.joint_speed_cap!r}")

@@ -10,7 +10,7 @@ from capture.cores.plant import PlantConfig
 from capture.cores.twin_update import TwinConfig
 from capture.nodes.base import SessionSettings
 from learn.reward import RewardConfig
-from twincell.spec import PlannerParams
+from twincell.spec import D_F, PlannerParams
 
 __all__ = ["cell_name", "plant_config", "perception_config", "twin_config", "planner_config", "robot_address",
            "robot_config", "driver_config", "ROBOT_KINDS"]
@@ -41,12 +41,13 @@ def twin_config(settings: SessionSettings) -> TwinConfig:
 def planner_config(settings: SessionSettings, **changes) -> PlannerConfig:
     """The planner's configuration from the settings' ``planner`` record (a ``PlannerParams``'s fields
     with ``policy``, as logs carry it); ``changes`` override those fields (``d_t``, ``d_f``, ``d_s``,
-    ``task_zone``, ``mode``, ``policy``, ``stochastic``): replay's what-if. A log from before the task zone
-    ran the paper's switch."""
+    ``task_zone``, ``zone_floor``, ``mode``, ``policy``, ``stochastic``): replay's what-if. A log from before the
+    task zone ran the paper's switch; one from before the zone's floor had D_F as its floor."""
     p = {"task_zone": 0.0, **settings.planner, **changes}
     reward = dict(p.pop("reward", {}))
     if "d_f" in reward:  # logs and changes name D_F with the reward's terms (Eq. 11)
         p.setdefault("d_f", reward.pop("d_f"))
+    p.setdefault("zone_floor", p.get("d_f", D_F))
     extra = {k: p.pop(k) for k in ("policy", "stochastic") if k in p}
     return PlannerConfig(cell=cell_name(settings), task=settings.task, planner=PlannerParams(**p),
                          reward=RewardConfig(**reward), **extra)

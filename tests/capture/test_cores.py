@@ -138,7 +138,7 @@ def test_planner_holds_on_a_halt_and_until_the_target_is_seen():
 
 
 def test_the_decision_names_the_switch_distance_in_force():
-    """Near the grasp the planner switches at D_F (the task zone) and says so; farther, or with
+    """Near the grasp the planner switches at the zone's floor (the task zone) and says so; farther, or with
     task_zone=0 (the paper's rule), at D_T."""
     plant = PlantCore(PlantConfig(task="pick_place", camera=False))
     out = plant.start_episode(0, 3)
@@ -146,7 +146,7 @@ def test_the_decision_names_the_switch_distance_in_force():
     for zone, d_gt, d_switch, mode in ((0.15, 0.10, 0.18, PlannerMode.PLANNER_MODE_GEOMETRY),
                                        (0.15, 0.30, 0.29, PlannerMode.PLANNER_MODE_RL),
                                        (0.0, 0.10, 0.29, PlannerMode.PLANNER_MODE_RL)):
-        planner = PlannerCore(PlannerConfig(planner=PlannerParams(task_zone=zone), task="pick_place"))
+        planner = PlannerCore(PlannerConfig(planner=PlannerParams(task_zone=zone, zone_floor=0.18), task="pick_place"))
         planner.start_episode(out[0].message, 0)
         state = _direct(plant.state, 0)
         state.d_gt, state.d_ro = d_gt, 0.25
@@ -381,3 +381,16 @@ def test_a_log_from_before_the_task_zone_replays_on_the_papers_switch():
     assert planner_config(old).planner.task_zone == 0.0
     assert planner_config(SessionSettings(seeds=(SEED,), planner={"task_zone": 0.15})).planner.task_zone == 0.15
     assert planner_config(old, task_zone=0.1).planner.task_zone == 0.1  # what-if --set task_zone=0.1
+
+
+def test_a_log_from_before_the_zone_floor_replays_with_d_f_as_its_floor_and_a_new_one_with_its_own():
+    from capture.nodes.base import SessionSettings
+    from capture.nodes.configs import planner_config
+    from twincell.spec import D_F, ZONE_FLOOR
+
+    old = SessionSettings(seeds=(SEED,), planner={"task_zone": 0.15})
+    assert planner_config(old).planner.zone_floor == D_F
+    assert planner_config(old, d_f=0.12).planner.zone_floor == 0.12  # what-if --set d_f on such a log moves it too
+    assert planner_config(old, zone_floor=0.1).planner.zone_floor == 0.1
+    new = SessionSettings(seeds=(SEED,), planner={"task_zone": 1.5, "zone_floor": ZONE_FLOOR})
+    assert planner_config(new).planner.zone_floor == ZONE_FLOOR != D_F

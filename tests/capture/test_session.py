@@ -68,7 +68,8 @@ def test_ground_truth_session_is_recorded_whole_with_provenance(tmp_path):
         refs = {i.topic.split("/", 2)[2]: i.sequence for i in cmd.header.inputs}
         assert refs["twin/state"] in twin_seqs and "robot/state" in refs and "planner/decision" in refs
     decision = PlannerDecision.FromString(by_topic["planner/decision"][5][0].data)
-    assert decision.d_t == pytest.approx(0.29) and decision.stage >= 1
+    # The switch distance in force: D_T, or less where the task zone holds (everywhere, by default), and it says so.
+    assert 0 < decision.d_t <= 0.29 and decision.task_zone == (decision.d_t < 0.29) and decision.stage >= 1
     # Sequences on every topic run 1..N without a gap.
     for suffix, rows in by_topic.items():
         seqs = [m.sequence for m, _ in rows]
@@ -89,8 +90,11 @@ def test_ground_truth_session_is_recorded_whole_with_provenance(tmp_path):
     assert [(e["task"], e["outcome"], e["steps"]) for e in info["episodes"]] == \
         [("button_press", "success", e["steps"]) for e in summary["episodes"]]
     assert info["channels"]["twincell/cell0/robot/command"]["messages"] == steps and info["lost"] == 0
-    cut = tmp_path / "cut.mcap"
-    cut.write_bytes(log.read_bytes()[: log.stat().st_size // 2])
+    cut = tmp_path / "cut.mcap"  # cut inside the last chunk: the chunks before it stay whole
+    with open(log, "rb") as f:
+        chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) >= 2, len(chunks)
+    cut.write_bytes(log.read_bytes()[: chunks[-1].chunk_start_offset + chunks[-1].chunk_length // 2])
     damaged = log_info(cut)
     assert damaged["damage"] and 0 < damaged["messages"] < info["messages"]
 

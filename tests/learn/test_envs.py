@@ -254,9 +254,11 @@ def test_the_env_config_keeps_the_flat_form_policy_files_carry():
     """Shipped policies' headers hold this form: a change here would change their bytes."""
     flat = EnvConfig().to_dict()
     assert flat == {"task": "pick_place", "mode": "adaptive", "obstacle": "plate", "motion": "1d", "d_t": 0.29,
-                    "d_s": 0.037, "task_zone": 0.15, "distance_noise": 0.005, "max_steps": 1500,
+                    "d_s": 0.037, "task_zone": 1.5, "distance_noise": 0.005, "max_steps": 1500,
                     "reward": {"lambda1": 0.3, "lambda2": 0.3, "lambda3": 0.1, "lambda4": 1.0, "d_f": 0.18, "alpha": 1.0}}
     assert EnvConfig.from_dict(flat) == EnvConfig()
+    floored = EnvConfig(planner=PlannerParams(zone_floor=0.12))  # the zone's floor only where it is not the default
+    assert floored.to_dict()["zone_floor"] == 0.12 and EnvConfig.from_dict(floored.to_dict()) == floored
     assert EnvConfig().replace(d_f=0.2, task="cube_push").planner.d_f == 0.2
     with pytest.raises(UnknownNameError, match="environment mode"):
         EnvConfig(planner=PlannerParams(mode="geometry"))

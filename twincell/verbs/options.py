@@ -10,7 +10,7 @@ from dataclasses import fields
 from pathlib import Path
 
 from twincell.spec import (D_F, D_S, D_T, MAX_STEPS, MOTION_NAMES, OBSTACLE_NAMES, PLANNER_MODES, TASK_NAMES,
-                           TASK_ZONE, CellSpec, PlannerParams)
+                           TASK_ZONE, ZONE_FLOOR, CellSpec, PlannerParams)
 
 __all__ = ["choice", "positive", "non_negative", "positive_float", "log_file", "zenoh_config_file",
            "add_zenoh_config_option", "add_task_option", "add_cell_options", "add_planner_options", "cell_spec",
@@ -113,8 +113,12 @@ _PLANNER_HELP = {
     "d_t": f"switch distance D_T, metres (default {D_T})",
     "d_f": f"safety distance D_F of the reward and the task zone, metres (default {D_F})",
     "d_s": f"step size D_S, metres (and radians) per step (default {D_S})",
-    "task_zone": f"within this of the stage's grasp or goal, the switch distance is D_F (more for an obstacle closing "
-                 f"in) instead of D_T, metres (default {TASK_ZONE}; 0: the paper's switch on D_T alone)",
+    "task_zone": f"within this of the stage's grasp or goal, the switch distance is the zone's floor plus 1 s of an "
+                 f"obstacle's closing speed, at most D_T, instead of D_T, metres (default {TASK_ZONE}: everywhere in "
+                 f"reach; 0: the paper's switch on D_T alone)",
+    "zone_floor": f"the task zone's switch distance for an obstacle not closing in, metres (default {ZONE_FLOOR}; "
+                  f"D_F where it is larger and the TCP is below 10 cm, where the policy may only rise; it was D_F "
+                  f"everywhere until 2026-12-24)",
     "joint_speed_cap": "the fastest any joint is commanded, rad/s (default 0: each joint's rated speed; a --robot "
                        "jaka session sets 1.884, 0.6 of JAKA's servo limit, so that the driver's cubic stays in it)",
 }
@@ -123,7 +127,7 @@ _PLANNER_HELP = {
 def add_planner_options(p: argparse.ArgumentParser, modes: Sequence[str] = PLANNER_MODES,
                         task_zone_default: float | None = None) -> None:
     """One option per ``PlannerParams`` field: ``--mode``, ``--d-t``, ``--d-f``, ``--d-s``, ``--task-zone``,
-    ``--joint-speed-cap``."""
+    ``--zone-floor``, ``--joint-speed-cap``."""
     default = PlannerParams()
     for f in fields(PlannerParams):
         flag = "--" + f.name.replace("_", "-")
