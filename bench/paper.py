@@ -638,7 +638,7 @@ def _table4_render(result: dict, out: Path) -> str:
     if result.get("revisions"):
         lines += ["", f"Rows computed at revision {', '.join(result['revisions'])}, each cached in `docs/paper/"
                       f"{TABLE4_ROWS}/` by its inputs (the policies' manifest, the episodes and seed, the task and motion, "
-                      "the robot's key vertices, the planner's settings: D_T, D_F, D_S, the task zone)."]
+                      "the robot's key vertices, the planner's settings: D_T, D_F, D_S, the task zone and its floor)."]
     return "\n".join(lines)
 
 
