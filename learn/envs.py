@@ -18,7 +18,7 @@ import numpy as np
 
 from learn.registration import ENV_IDS, register_envs
 from learn.reward import RewardConfig, reward_terms
-from planning.adaptive import ZONE_FLOOR, Mode
+from planning.adaptive import Mode
 from planning.control import ACT_DIM, OBS_DIM, WAYPOINT_REACH, WAYPOINT_STEPS, observation, rl_goal, toward_batch
 from planning.planner import AdaptivePlanner
 from planning.stages import step_events
@@ -37,6 +37,7 @@ ACTIONS = ("step", "waypoint")
 TRAIN_SEED_LIMIT = 2**30
 _FLAT_CELL = ("task", "obstacle", "motion", "distance_noise", "max_steps")
 _FLAT_PLANNER = ("mode", "d_t", "d_s", "task_zone")
+_SET_PLANNER = ("zone_floor",)  # in the flat form only where not the default (the headers before it stay as they were)
 
 
 @dataclass(frozen=True)
@@ -62,13 +63,13 @@ class EnvConfig:
     @classmethod
     def from_dict(cls, data: dict) -> "EnvConfig":
         """From ``to_dict``'s form. Strict: an unknown key is an error; so is one in ``reward``."""
-        known = {*_FLAT_CELL, *_FLAT_PLANNER, "zone_floor", "reward", "action"}
+        known = {*_FLAT_CELL, *_FLAT_PLANNER, *_SET_PLANNER, "reward", "action"}
         unknown = sorted(set(data) - known)
         if unknown:
             raise ConfigError(f"unknown env config keys {unknown}; valid keys: {sorted(known)}")
         reward = dict(data.get("reward") or {})
         check_keys(RewardConfig, {k: v for k, v in reward.items() if k != "d_f"}, "reward")
-        planner = {k: data[k] for k in (*_FLAT_PLANNER, "zone_floor") if k in data}
+        planner = {k: data[k] for k in (*_FLAT_PLANNER, *_SET_PLANNER) if k in data}
         if "d_f" in reward:
             planner["d_f"] = reward.pop("d_f")
         return cls(spec=CellSpec(**{k: data[k] for k in _FLAT_CELL if k in data}), planner=PlannerParams(**planner),
@@ -83,8 +84,7 @@ class EnvConfig:
         reward = {f.name: getattr(self.reward, f.name) for f in fields(RewardConfig)}
         out["reward"] = {**{k: reward[k] for k in ("lambda1", "lambda2", "lambda3", "lambda4")}, "d_f": p.d_f,
                          "alpha": reward["alpha"]}
-        if p.zone_floor != ZONE_FLOOR:  # only where set: the headers of policies trained before it stay as they were
-            out["zone_floor"] = p.zone_floor
+        out.update({k: getattr(p, k) for k in _SET_PLANNER if getattr(p, k) != getattr(PlannerParams, k)})
         if reward["step_cost"]:  # not the paper's: only where set
             out["reward"]["step_cost"] = reward["step_cost"]
         if self.action != "step":  # only where it is not the paper's: every earlier policy's header stays as it was

@@ -34,8 +34,8 @@ def env_config(args: argparse.Namespace):
     from learn.envs import EnvConfig
     from learn.reward import RewardConfig
 
-    return EnvConfig(spec=cell_spec(args), planner=planner_params(args), reward=RewardConfig(alpha=args.reward_factor, step_cost=args.step_cost),
-                     action=args.action)
+    return EnvConfig(spec=cell_spec(args), planner=planner_params(args),
+                     reward=RewardConfig(alpha=args.reward_factor, step_cost=args.step_cost), action=args.action)
 
 
 def add_fidelity_options(p: argparse.ArgumentParser, who: str = "kinematic backend") -> None:
