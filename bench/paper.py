@@ -572,9 +572,11 @@ def _table4_rows() -> dict[tuple[str, str], dict]:
     from twin.distance import ROBOT_VERTICES
     from twincell.spec import PlannerParams
 
-    manifest = _sha(_manifest_path("adaptive_ppo"))
-    # The robot's key vertices and the session's planner settings are inputs: when the policy takes over rests on them.
-    return {(task, motion): {"manifest": manifest, "episodes": 30, "seed": 0, "task": task, "motion": motion,
+    policies = _manifest("adaptive_ppo")
+    # The row's policy file (not the manifest: re-evaluating one task's entry leaves the other rows standing), the
+    # robot's key vertices and the session's planner settings are inputs: when the policy takes over rests on them.
+    return {(task, motion): {"policy": policies.get(task, {}).get("sha256"), "episodes": 30, "seed": 0, "task": task,
+                             "motion": motion,
                              "robot_vertices": ROBOT_VERTICES[motion], "planner": asdict(PlannerParams()),
                              "command": f"python bench/bench_closed_loop.py --episodes 30 --tasks {task} --motions {motion}"}
             for task in TASKS for motion in TABLE4_MOTIONS}
@@ -637,7 +639,7 @@ def _table4_render(result: dict, out: Path) -> str:
     lines += ["", "Where ours misses the paper's: " + ("; ".join(misses) if misses else "nowhere") + "."]
     if result.get("revisions"):
         lines += ["", f"Rows computed at revision {', '.join(result['revisions'])}, each cached in `docs/paper/"
-                      f"{TABLE4_ROWS}/` by its inputs (the policies' manifest, the episodes and seed, the task and motion, "
+                      f"{TABLE4_ROWS}/` by its inputs (the task's policy file, the episodes and seed, the task and motion, "
                       "the robot's key vertices, the planner's settings: D_T, D_F, D_S, the task zone and its floor)."]
     return "\n".join(lines)
 

@@ -478,19 +478,55 @@ class CubePush(TaskFixture):
         dragged there by the avoiding arm)."""
         return -1.0 if self.target_pose()[0, 3] < self.goal[0] - self.PAST else 1.0
 
+    # A cube the avoiding arm turned or knocked off its line: pushed from its far face along x, the fingers came down
+    # on a corner (PhysX shot the cube 10 cm off) or slid past its side, which made most of cube_push's twin failures.
+    # Beyond these dead bands (so that an undisturbed push is as it always was, to the bit) the push point stands
+    # behind the cube on the line from it to the goal, clear of its footprint along that line by YAW_MARGIN more (the
+    # fingers come down on a diagonal from a via point up to 1 cm off).
+    ASIDE = 0.005  # m off the goal's line from which the cube is pushed along cube → goal instead of along x
+    YAW_REACH = 0.001  # m the footprint must reach past HALF along the push before the stand-off grows
+    YAW_MARGIN = 0.005
+
     @staticmethod
-    def push_point(centre: np.ndarray, side: np.ndarray | float = 1.0) -> np.ndarray:
+    def push_point(centre: np.ndarray, side: np.ndarray | float = 1.0, heading: np.ndarray | None = None,
+                   yaw: float = 0.0) -> np.ndarray:
         """The TCP's place to push a cube at ``centre`` from its far face (``side`` +1) or its near face
         (-1); batched over (..., 3) centres and sides (the kinematic training cell's). Closed fingers are
-        2 cm thick along x; they touch the pushed face at mid-height."""
-        offset = np.array([CubePush.HALF + 0.01 + 0.002, 0.0, FINGERTIP_BELOW_TCP + 0.008 - CubePush.HALF])
-        return centre + np.asarray(side, float)[..., None] * offset * [1.0, 0.0, 0.0] + offset * [0.0, 1.0, 1.0]
+        2 cm thick along x; they touch the pushed face at mid-height. With ``heading`` (a unit vector in the
+        table's plane) the push goes that way instead of along ∓x, from behind a cube turned by ``yaw``
+        about z, whose footprint reaches HALF·(|cos| + |sin|) of the angle between them along it."""
+        lift = np.array([0.0, 0.0, FINGERTIP_BELOW_TCP + 0.008 - CubePush.HALF])
+        if heading is None:
+            behind = np.asarray(side, float)[..., None] * np.array([CubePush.HALF + 0.01 + 0.002, 0.0, 0.0])
+            return centre + behind + lift
+        turn = yaw - np.arctan2(heading[1], heading[0])
+        reach = CubePush.HALF * (abs(np.cos(turn)) + abs(np.sin(turn)))
+        half = reach + CubePush.YAW_MARGIN if reach - CubePush.HALF > CubePush.YAW_REACH else CubePush.HALF
+        return centre - (half + 0.01 + 0.002) * np.append(heading, 0.0) + lift
+
+    def _heading(self) -> np.ndarray | None:
+        """The push's way where the cube is off the goal's line or turned (a unit vector), else None: along ∓x."""
+        to_goal = self.goal[:2] - self.target_pose()[:2, 3]
+        length = float(np.linalg.norm(to_goal))
+        yaw = self._yaw()
+        reach = self.HALF * (abs(np.cos(yaw)) + abs(np.sin(yaw)))
+        if length < 1e-6 or (abs(to_goal[1]) <= self.ASIDE and reach - self.HALF <= self.YAW_REACH):
+            return None
+        if abs(to_goal[1]) <= self.ASIDE:  # on the line, only turned: along ∓x as before, clear of the corner
+            return np.array([-self.side(), 0.0])
+        return to_goal / length
+
+    def _yaw(self) -> float:
+        """The cube's turn about z, radians."""
+        pose = self.target_pose()
+        return float(np.arctan2(pose[1, 0], pose[0, 0]))
 
     def grasp_pose(self) -> np.ndarray:
-        return down_pose(self.push_point(self.target_pose()[:3, 3], self.side()), 0.0)
+        return down_pose(self.push_point(self.target_pose()[:3, 3], self.side(), self._heading(), self._yaw()), 0.0)
 
     def goal_position(self) -> np.ndarray:
-        return self.push_point(self.goal, self.side())
+        heading = self._heading()
+        return self.push_point(self.goal, self.side(), heading, 0.0 if heading is None else self._yaw())
 
     def progress(self) -> float:
         return float(np.linalg.norm(self.target_pose()[:2, 3] - self.goal[:2]))

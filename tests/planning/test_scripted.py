@@ -103,3 +103,33 @@ def test_a_cube_gone_past_its_goal_is_pushed_back_from_its_other_face():
     tcp = _pose(pose[0, 3] + 0.032, 0.0, 0.018)  # the fingers at the far face, as the cube slid on
     again = resync("cube_push", pushing, 3, PlannerObservation(tcp, near_push, near_goal))
     assert again.phase == 0 and np.array_equal(again.anchor, near_push)
+
+
+def test_a_cube_knocked_off_its_line_or_turned_is_pushed_from_behind_toward_the_goal():
+    """Off the goal's line by more than ASIDE, the push point stands behind the cube on the line from it to the
+    goal, and the goal point ends that line; a turned cube's push point clears its corner; within the dead
+    bands the push point is the x-axis one, to the bit (an undisturbed push, and the golden logs, as before)."""
+    from twin.tasks import CubePush
+
+    cube = object.__new__(CubePush)  # the geometry only: no scene
+    cube.goal = np.array([0.28, 0.0, CubePush.HALF])
+    pose = np.eye(4)
+    cube.target_pose = lambda: pose
+    pose[:3, 3] = [0.40, 0.003, CubePush.HALF]  # within ASIDE, unturned: along x
+    straight = cube.grasp_pose()[:3, 3]
+    assert np.array_equal(straight, CubePush.push_point(pose[:3, 3]))
+    pose[:3, 3] = [0.40, -0.04, CubePush.HALF]  # 4 cm off the line
+    push, goal = cube.grasp_pose()[:3, 3], cube.goal_position()
+    heading = (cube.goal[:2] - pose[:2, 3]) / np.linalg.norm(cube.goal[:2] - pose[:2, 3])
+    ahead = pose[:2, 3] - push[:2]  # from the push point to the cube: along the heading, the stand-off long
+    assert ahead[0] * heading[1] - ahead[1] * heading[0] == approx(0.0, abs=1e-12) and ahead @ heading > 0
+    # an unturned cube pushed at an angle reaches HALF·(|cos| + |sin|) of it along the push
+    stand_off = CubePush.HALF * (abs(heading[0]) + abs(heading[1])) + CubePush.YAW_MARGIN + 0.012
+    assert np.linalg.norm(ahead) == approx(stand_off)
+    assert goal[:2] == approx(cube.goal[:2] - heading * stand_off)  # the push ends with the cube at the goal
+    yaw = np.radians(45.0)  # on the line, turned by 45°: its corner reaches HALF·√2 along x
+    pose[:3, :3] = [[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]
+    pose[:3, 3] = [0.40, 0.0, CubePush.HALF]
+    corner = pose[0, 3] + CubePush.HALF * np.sqrt(2.0)
+    clearance = cube.grasp_pose()[0, 3] - 0.01 - corner  # the closed fingers are 2 cm thick along x
+    assert clearance == approx(0.002 + CubePush.YAW_MARGIN)
