@@ -129,24 +129,26 @@ def _scenario(cell: list[str]) -> str | None:
 
 def ship(task: str, runs: Path, kinematic_steps: int, twin_steps: int, episodes: int, seed: int,
          method: str = "adaptive_ppo", obstacle: str = "plate", motion: str = "1d",
-         fidelity: CellFidelity = CellFidelity()) -> dict:
+         fidelity: CellFidelity = CellFidelity(), task_zone: float = 0.0) -> dict:
     cell = _cell(obstacle, motion)
     flags = METHODS[method] + cell
     name = "_".join([task] + ([method] if method != "adaptive_ppo" else []) + ([_scenario(cell)] if cell else []))
-    # Trained on the paper's switch (the policy is asked whenever D_ro <= D_T, near the target too), as
-    # the shipped files were; evaluated, like every session, with the task zone.
+    # Trained on the paper's switch (``task_zone`` 0: the policy is asked whenever D_ro <= D_T, near the target too),
+    # as the shipped 1D files were, or on the sessions' (the zone everywhere, 1.5), which every evaluation runs;
+    # evaluated, like every session, with the task zone.
+    zone = f"{task_zone:g}"
     pre = ["train", "--task", task, *flags, "--backend", "kinematic", "--steps", str(kinematic_steps), "--seed",
-           str(seed), "--task-zone", "0", *shard_flags(method), *fidelity.flags(),
+           str(seed), "--task-zone", zone, *shard_flags(method), *fidelity.flags(),
            "-o", str(runs / f"{name}_kinematic"), "--json"]
     pre_summary = twincell_json(pre)
     fine = ["train", "--task", task, *flags, "--backend", "twin", "--steps", str(twin_steps), "--seed", str(seed),
-            "--task-zone", "0", "--init", str(runs / f"{name}_kinematic" / "policy.policy"), "-o", str(runs / name),
+            "--task-zone", zone, "--init", str(runs / f"{name}_kinematic" / "policy.policy"), "-o", str(runs / name),
             "--json"]
     fine_summary = twincell_json(fine) if twin_steps > 0 else None
     final = runs / name / "policy.policy" if fine_summary else runs / f"{name}_kinematic" / "policy.policy"
     stages = [pre_summary] + ([fine_summary] if fine_summary else [])
     extra = (f" --method {method}" if method != "adaptive_ppo" else "") + (" " + " ".join(cell) if cell else "") + \
-        "".join(" " + flag for flag in fidelity.flags())
+        "".join(" " + flag for flag in fidelity.flags()) + (f" --task-zone {zone}" if task_zone else "")
     return _package(task, method, stages, ["twincell " + " ".join(pre)] + (["twincell " + " ".join(fine)] if fine_summary else []),
                     f"python -m learn.ship{extra} --tasks {task} --kinematic-steps {kinematic_steps} --twin-steps "
                     f"{twin_steps}", final, episodes, twin_steps > 0, cell)
@@ -206,6 +208,9 @@ def main() -> None:
                         help="the kinematic stage's collision tests along each control step (twincell train)")
     parser.add_argument("--speed-limit", action="store_true",
                         help="the kinematic stage's joints at their rated speed, as in the twin (twincell train)")
+    parser.add_argument("--task-zone", type=float, default=0.0, metavar="M",
+                        help="the switch the policies train on (twincell train --task-zone): 0, the paper's (default, "
+                             "as the 1D files were shipped); 1.5, the zone everywhere, as every evaluation and session")
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--from", dest="run", metavar="RUN",
@@ -238,7 +243,8 @@ def main() -> None:
         else:
             entry = ship(task, Path(args.runs), args.kinematic_steps, args.twin_steps, args.episodes, args.seed,
                          args.method, args.obstacle, args.motion,
-                         CellFidelity(collision_checks=args.collision_checks, speed_limit=args.speed_limit))
+                         CellFidelity(collision_checks=args.collision_checks, speed_limit=args.speed_limit),
+                         args.task_zone)
         # Read again just before writing: another ship of the same folder (another task, trained meanwhile) may have
         # written its entry since this one started, and it must not be lost.
         manifest = read_manifest(args.method, scenario)

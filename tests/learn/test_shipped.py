@@ -75,6 +75,9 @@ def test_every_shipped_scenario_policy_was_trained_in_its_scenario():
         obstacle, motion = SCENARIOS[scenario]
         assert (env["mode"], env["obstacle"], env["motion"]) == ("adaptive", obstacle, motion)
         assert f"--obstacle {obstacle} --motion {motion}" in entry["command"]
+        # the switch it trained on: the paper's (task zone 0) unless its command names the zone (learn.ship --task-zone)
+        zone = entry["command"].split("--task-zone ")[1].split()[0] if "--task-zone" in entry["command"] else "0"
+        assert env["task_zone"] == float(zone), f"{scenario}/{task}: trained with task zone {env['task_zone']}"
         assert (method_dir("adaptive_ppo", scenario) / f"{task}_learning_curve.csv").is_file()
         assert entry["evaluation"]["episodes"] == 200
     for task in read_manifest()["policies"]:  # Fig. 9's adaptive-PPO curves
