@@ -460,6 +460,7 @@ def _fig11_render(result: dict, out: Path) -> str:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.8))
+    misses: list[str] = []  # a cell under the bottom of the paper's range for its method
     lines = ["| method | " + " | ".join(f"α = {a}" for a in FIG11_ALPHAS) + " | paper's range |",
              "|---|" + "---|" * (len(FIG11_ALPHAS) + 1)]
     for method in FIG11_STEPS:
@@ -469,6 +470,9 @@ def _fig11_render(result: dict, out: Path) -> str:
         paper = PAPER_FIG11.get(method)
         lines.append(f"| {METHOD_NAMES[method]} | " + " | ".join(_pct(v) for v in values) +
                      f" | {f'{paper[0]:.1%}–{paper[1]:.1%}' if paper else '–'} |")
+        short = [f"α = {a} {_pct(v)}" for a, v in zip(FIG11_ALPHAS, values) if paper and v is not None and v < paper[0]]
+        if short:
+            misses.append(f"{METHOD_NAMES[method].split(' (')[0]} ({', '.join(short)}; paper from {paper[0]:.1%})")
     ax.set_xlabel("reward factor α")
     ax.set_ylabel("pick_place success")
     ax.set_ylim(0, 1.02)
@@ -481,7 +485,8 @@ def _fig11_render(result: dict, out: Path) -> str:
     budgets = ", ".join(f"{METHOD_NAMES[m].split(' (')[0]} {n:,}" for m, n in FIG11_STEPS.items())
     return "\n".join([f"![Fig. 11]({_relative(png)})", "",
                       f"pick_place, {FIG11_EPISODES} twin episodes a cell, trained in the kinematic cell only, seed 0; "
-                      f"budgets (cell steps): {budgets}. The paper trained 5M steps a cell.", "", *lines,
+                      f"budgets (cell steps): {budgets}. The paper trained 5M steps a cell.", "", *lines, "",
+                      "Where ours misses the paper's range: " + ("; ".join(misses) if misses else "nowhere") + ".",
                       *_missing(result, _fig11_cells())])
 
 
