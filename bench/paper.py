@@ -466,13 +466,14 @@ def _fig11_render(result: dict, out: Path) -> str:
     for method in FIG11_STEPS:
         values = [result["cells"].get(f"{method}@{a}", {}).get("evaluation", {}).get("success_rate")
                   for a in FIG11_ALPHAS]
-        ax.plot(FIG11_ALPHAS, values, marker="o", label=METHOD_NAMES[method].split(" (")[0])
+        name = METHOD_NAMES[method].split(" (")[0]
+        ax.plot(FIG11_ALPHAS, values, marker="o", label=name)
         paper = PAPER_FIG11.get(method)
         lines.append(f"| {METHOD_NAMES[method]} | " + " | ".join(_pct(v) for v in values) +
                      f" | {f'{paper[0]:.1%}–{paper[1]:.1%}' if paper else '–'} |")
         short = [f"α = {a} {_pct(v)}" for a, v in zip(FIG11_ALPHAS, values) if paper and v is not None and v < paper[0]]
         if short:
-            misses.append(f"{METHOD_NAMES[method].split(' (')[0]} ({', '.join(short)}; paper from {paper[0]:.1%})")
+            misses.append(f"{name} ({', '.join(short)}; paper from {paper[0]:.1%})")
     ax.set_xlabel("reward factor α")
     ax.set_ylabel("pick_place success")
     ax.set_ylim(0, 1.02)

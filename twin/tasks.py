@@ -499,34 +499,34 @@ class CubePush(TaskFixture):
         if heading is None:
             behind = np.asarray(side, float)[..., None] * np.array([CubePush.HALF + 0.01 + 0.002, 0.0, 0.0])
             return centre + behind + lift
-        turn = yaw - np.arctan2(heading[1], heading[0])
-        reach = CubePush.HALF * (abs(np.cos(turn)) + abs(np.sin(turn)))
+        reach = CubePush._reach(yaw - np.arctan2(heading[1], heading[0]))
         half = reach + CubePush.YAW_MARGIN if reach - CubePush.HALF > CubePush.YAW_REACH else CubePush.HALF
         return centre - (half + 0.01 + 0.002) * np.append(heading, 0.0) + lift
 
-    def _heading(self) -> np.ndarray | None:
-        """The push's way where the cube is off the goal's line or turned (a unit vector), else None: along ∓x."""
-        to_goal = self.goal[:2] - self.target_pose()[:2, 3]
-        length = float(np.linalg.norm(to_goal))
-        yaw = self._yaw()
-        reach = self.HALF * (abs(np.cos(yaw)) + abs(np.sin(yaw)))
-        if length < 1e-6 or (abs(to_goal[1]) <= self.ASIDE and reach - self.HALF <= self.YAW_REACH):
-            return None
-        if abs(to_goal[1]) <= self.ASIDE:  # on the line, only turned: along ∓x as before, clear of the corner
-            return np.array([-self.side(), 0.0])
-        return to_goal / length
+    @staticmethod
+    def _reach(turn) -> float:
+        """How far a cube turned by ``turn`` (radians about z) from the push's way reaches along it from its centre."""
+        return CubePush.HALF * (abs(np.cos(turn)) + abs(np.sin(turn)))
 
-    def _yaw(self) -> float:
-        """The cube's turn about z, radians."""
+    def _push_way(self) -> tuple[np.ndarray | None, float]:
+        """The push's way where the cube is off the goal's line or turned (a unit vector; None: along ∓x), and the
+        cube's yaw (radians)."""
         pose = self.target_pose()
-        return float(np.arctan2(pose[1, 0], pose[0, 0]))
+        yaw = float(np.arctan2(pose[1, 0], pose[0, 0]))
+        to_goal = self.goal[:2] - pose[:2, 3]
+        length = float(np.linalg.norm(to_goal))
+        turned = self._reach(yaw) - self.HALF > self.YAW_REACH
+        if length < 1e-6 or (abs(to_goal[1]) <= self.ASIDE and not turned):
+            return None, yaw
+        if abs(to_goal[1]) <= self.ASIDE:  # on the line, only turned: along ∓x as before, clear of the corner
+            return np.array([-self.side(), 0.0]), yaw
+        return to_goal / length, yaw
 
     def grasp_pose(self) -> np.ndarray:
-        return down_pose(self.push_point(self.target_pose()[:3, 3], self.side(), self._heading(), self._yaw()), 0.0)
+        return down_pose(self.push_point(self.target_pose()[:3, 3], self.side(), *self._push_way()), 0.0)
 
     def goal_position(self) -> np.ndarray:
-        heading = self._heading()
-        return self.push_point(self.goal, self.side(), heading, 0.0 if heading is None else self._yaw())
+        return self.push_point(self.goal, self.side(), *self._push_way())
 
     def progress(self) -> float:
         return float(np.linalg.norm(self.target_pose()[:2, 3] - self.goal[:2]))
