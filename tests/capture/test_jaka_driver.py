@@ -193,7 +193,12 @@ def test_a_stalled_command_source_trips_the_watchdog(cell):
         time.sleep(0.01)
     assert [ev.outcome for ev in events] == ["watchdog"]
     assert 0.25 <= events[0].time - stalled < 0.6
-    assert not e.snapshot().servo_mode
+    # the hold (servo_move 0) is sent before the event but without waiting for the reply: the emulator takes it
+    # on its own thread, so on a loaded machine it may still be in servo mode the instant the event arrives
+    left = time.monotonic() + 0.5
+    while e.snapshot().servo_mode and time.monotonic() < left:
+        time.sleep(0.005)
+    assert not e.snapshot().servo_mode, "the controller was still in servo mode 0.5 s after the watchdog"
     assert _held(e, settle=0.0) < 1e-4
 
 
