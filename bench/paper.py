@@ -564,6 +564,59 @@ register("seeds", "Seed variance: adaptive PPO over 5 training seeds", lambda: _
          lambda inputs, train=False: _grid_compute(_seed_cells(), train), _seeds_render)
 
 
+# The baselines' sweep: the obvious hyper-parameters of each baseline, one at a time from its Table 2 settings, on the
+# task where the PPO baselines fall furthest short of the paper (drawer_open), 1M cell steps in the kinematic cell,
+# seed 0, each evaluated on 100 twin episodes. The winner is the highest success (ties: the Table 2 settings).
+SWEEP_TASK = "drawer_open"
+SWEEP_STEPS = 1_000_000
+SWEEP_EPISODES = 100
+SWEEP_SETTINGS = {"ppo": {"paper's": [], "lr 1e-3": ["--learning-rate", "1e-3"], "lr 1e-4": ["--learning-rate", "1e-4"],
+                          "entropy 0.01": ["--ent-coef", "0.01"], "rollout 20480": ["--rollout", "20480"]},
+                  "sac": {"paper's": [], "lr 1e-3": ["--learning-rate", "1e-3"], "lr 1e-4": ["--learning-rate", "1e-4"],
+                          "entropy 0.01": ["--ent-coef", "0.01"]}}
+SWEEP_METHODS = {"improved_ppo": "ppo", "ppo": "ppo", "sac": "sac"}  # method -> its learner's settings (cheapest first)
+
+
+def _sweep_cells() -> dict[str, tuple[list[str], list[str]]]:
+    cells = {}
+    for method, learner in SWEEP_METHODS.items():
+        for name, flags in SWEEP_SETTINGS[learner].items():
+            cells[f"{method}@{name}"] = (
+                [["train", "--task", SWEEP_TASK, *_method_flags(method), "--steps", str(SWEEP_STEPS), "--seed", "0",
+                  *flags]],
+                ["eval", "--task", SWEEP_TASK, *eval_flags(method), "--episodes", str(SWEEP_EPISODES)])
+    return cells
+
+
+def _sweep_render(result: dict, out: Path) -> str:
+    lines = [f"Each baseline's obvious hyper-parameters, one at a time from its Table 2 settings (PPO: learning rate "
+             f"3e-4 decaying to 0, no entropy bonus, a rollout of 10,240 transitions; SAC: learning rate 3e-4, entropy "
+             f"tuned to its target): {SWEEP_TASK}, {SWEEP_STEPS:,} cell steps in the kinematic cell, seed 0, "
+             f"{SWEEP_EPISODES} twin episodes a cell. Success (collision, overtime); **bold**: the method's best "
+             "(ties go to the Table 2 settings).", ""]
+    verdicts = []
+    for method, learner in SWEEP_METHODS.items():
+        names = list(SWEEP_SETTINGS[learner])
+        cells = {n: result["cells"].get(f"{method}@{n}", {}).get("evaluation") for n in names}
+        done = {n: e["success_rate"] for n, e in cells.items() if e}
+        best = max(done, key=lambda n: (done[n], n == "paper's")) if len(done) == len(names) else None
+        row = ["not trained" if e is None else
+               f"{_pct(e['success_rate'])} ({_pct(e['collision_rate'])}, {_pct(e['overtime_rate'])})"
+               for e in cells.values()]
+        lines += [f"| {METHOD_NAMES[method]} | " + " | ".join(names) + " |", "|---|" + "---|" * len(names),
+                  "| success | " + " | ".join(f"**{t}**" if n == best else t for n, t in zip(names, row)) + " |", ""]
+        if best is not None:
+            gain = done[best] - done["paper's"]
+            verdicts.append(f"{METHOD_NAMES[method]}: " + ("the Table 2 settings stand" if best == "paper's" else
+                                                           f"{best}, {gain:+.1%} over the Table 2 settings"))
+    lines.append("The best of each swept method: " + ("; ".join(verdicts) if verdicts else "none swept in full yet") + ".")
+    return "\n".join(lines + _missing(result, _sweep_cells()))
+
+
+register("sweep", "The baselines' hyper-parameter sweep", lambda: _grid_inputs(_sweep_cells()),
+         lambda inputs, train=False: _grid_compute(_sweep_cells(), train), _sweep_render)
+
+
 # -- Table 4: closed loop with perception in the loop ---------------------------------------------------------------
 # Each row (a task in a motion: 30 live episodes, minutes) is cached in docs/paper/table4_rows/HASH.json by its own
 # inputs as it ends, so an interrupted run keeps its rows and a change to one motion's cell reruns that motion's rows.

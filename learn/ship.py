@@ -10,12 +10,16 @@ kinematic cell on both cores, with their learning curves beside them:
 
     python -m learn.ship --method ppo --tasks cube_push --kinematic-steps 2000000 --twin-steps 0
     python -m learn.ship --method ppo --tasks cube_push --from runs/cube_push_pure    # package a finished run
+
+A finished run that started from the shipped file (``twincell train --init learn/policies/...``, a twin fine-tune)
+ships as that file's recipe followed by the run's command.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import shutil
 import subprocess
 import sys
@@ -108,11 +112,13 @@ def _package(task: str, method: str, stages: list[dict], commands: list[str], co
     else:
         evaluation = _evaluation_of(evaluated, final, task, episodes)
     first = stages[0]
+    by_stage = {"kinematic": 0, "twin": 0}
+    for k, stage in enumerate(stages):  # a stage says its backend, or is the kinematic pre-training and the twin after
+        for backend, steps in stage.get("by_stage", {("kinematic" if k == 0 else "twin"): stage["cell_steps"]}).items():
+            by_stage[backend] += steps
     return {
         "file": shipped.name, "sha256": file_sha256(shipped), "method": method, "commands": commands,
-        "command": command, "cell_steps": sum(s["cell_steps"] for s in stages),
-        "cell_steps_by_stage": {"kinematic": first["cell_steps"],
-                                "twin": stages[1]["cell_steps"] if len(stages) > 1 else 0},
+        "command": command, "cell_steps": sum(s["cell_steps"] for s in stages), "cell_steps_by_stage": by_stage,
         "wall_clock_s": round(sum(s["wall_clock_s"] for s in stages), 1),
         "env": first["env"], "evaluation": evaluation, "reproducible": reproducibility(twin_stage),
     }
@@ -175,9 +181,33 @@ def ship_run(task: str, method: str, run: Path, episodes: int, scenario: str | N
         raise SystemExit(f"ship: {run} trained on {summary['env']['obstacle']} {summary['env']['motion']}: pass the "
                          "same --obstacle and --motion")
     extra = " " + " ".join(cell) if cell else ""
-    return _package(task, method, [summary], [summary["command"]],
-                    f"{summary['command']}; then python -m learn.ship --method {method} --tasks {task}{extra} --from {run}",
-                    run / "policy.policy", episodes, False, cell, evaluated)
+    then = f"python -m learn.ship --method {method} --tasks {task}{extra} --from {run}"
+    before = _shipped_init(summary["command"], method, task, scenario)
+    if before is None:
+        return _package(task, method, [summary], [summary["command"]], f"{summary['command']}; then {then}",
+                        run / "policy.policy", episodes, False, cell, evaluated)
+    # A fine-tune of the shipped file: the recipe is that file's own, then this run (its --init names the first
+    # stage's policy), and the stages' budgets add up.
+    args = shlex.split(summary["command"])
+    backend = args[args.index("--backend") + 1] if "--backend" in args else "kinematic"
+    first = {**{k: before[k] for k in ("cell_steps", "wall_clock_s", "env")}, "by_stage": before["cell_steps_by_stage"]}
+    stage = {**summary, "by_stage": {backend: summary["cell_steps"]}}
+    return _package(task, method, [first, stage], [*before["commands"], summary["command"]],
+                    f"{before['command']}; then {summary['command']} (--init: the policy of the command before); then "
+                    f"{then}", run / "policy.policy", episodes, first["by_stage"].get("twin", 0) > 0 or
+                    backend == "twin", cell, evaluated)
+
+
+def _shipped_init(command: str, method: str, task: str, scenario: str | None) -> dict | None:
+    """The manifest entry of the shipped file a training command started from (``--init``), if it did."""
+    args = shlex.split(command)
+    if "--init" not in args:
+        return None
+    init = Path(args[args.index("--init") + 1])
+    entry = read_manifest(method, scenario).get("policies", {}).get(task)
+    if entry is None or not init.is_file() or file_sha256(init) != entry["sha256"]:
+        return None
+    return entry
 
 
 def reproducibility(twin_stage: bool) -> dict:

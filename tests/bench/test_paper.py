@@ -133,3 +133,28 @@ def test_table4_caches_each_row_and_a_motion_change_reruns_only_that_motion(pape
     monkeypatch.setitem(distance.ROBOT_VERTICES, "2d", 12)
     paper._table4_compute(paper._table4_inputs())
     assert sorted(calls[10:]) == sorted((t, "2d") for t in paper.TASKS)
+
+
+def test_the_sweep_varies_one_setting_at_a_time_and_names_each_methods_best(paper):
+    cells = paper._sweep_cells()
+    base = cells["ppo@paper's"][0][0]
+    for name, flags in paper.SWEEP_SETTINGS["ppo"].items():
+        stage = cells[f"ppo@{name}"][0][0]
+        assert stage == base + flags  # the Table 2 settings but the one swept
+    assert "--action" in cells["improved_ppo@paper's"][1] and "--algo" in cells["sac@paper's"][0][0]
+
+    def ev(success):
+        return {"evaluation": {"success_rate": success, "collision_rate": 0.0, "overtime_rate": 1 - success}}
+
+    result = {"cells": {f"ppo@{n}": ev(0.5) for n in paper.SWEEP_SETTINGS["ppo"]}}
+    result["cells"]["ppo@lr 1e-3"] = ev(0.75)
+    result["cells"]["improved_ppo@paper's"] = ev(0.5)  # the rest not trained: no best named
+    page = paper._sweep_render(result, paper.CACHE)
+    bold = [line for line in page.splitlines() if line.startswith("| success") and "**" in line]
+    assert len(bold) == 1 and "**75.0% (0.0%, 25.0%)**" in bold[0] and bold[0].count("**") == 2
+    assert "PPO: lr 1e-3, +25.0% over the Table 2 settings" in page
+    assert "Improved PPO (Luijckers et al. [26]):" not in page.split("The best of each swept method")[1]
+    assert "Not trained yet" in page
+
+    result["cells"]["ppo@lr 1e-3"] = ev(0.5)  # a tie: the Table 2 settings stand
+    assert "PPO: the Table 2 settings stand" in paper._sweep_render(result, paper.CACHE)

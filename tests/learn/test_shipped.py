@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 
@@ -131,3 +132,46 @@ def test_a_runs_own_evaluation_is_taken_only_for_its_task_size_and_a_policy_no_n
     os.utime(policy, (evaluated.stat().st_mtime + 10,) * 2)  # the policy was written again after its evaluation
     with pytest.raises(SystemExit, match="older than"):
         _evaluation_of(evaluated, policy, "cube_push", 200)
+
+
+def _finished_run(path, command: str, source) -> None:
+    """A run folder as ``twincell train`` leaves it (a policy, train.json) and its own 2-episode evaluation."""
+    path.mkdir(parents=True)
+    shutil.copyfile(source, path / "policy.policy")
+    env = {"task": "button_press", "mode": "pure", "obstacle": "plate", "motion": "1d"}
+    (path / "train.json").write_text(json.dumps({"task": "button_press", "algo": "ppo", "mode": "pure",
+                                                 "cell_steps": 2000, "wall_clock_s": 3.0, "env": env,
+                                                 "command": command}))
+    (path / "eval.json").write_text(json.dumps({"task": "button_press", "episodes": 2, "success_rate": 0.5}))
+
+
+def test_a_fine_tune_of_the_shipped_file_ships_as_its_recipe_then_the_run(tmp_path, monkeypatch):
+    import learn.shipped
+    from learn.ship import ship_run
+
+    monkeypatch.setattr(learn.shipped, "BASELINES", tmp_path / "baselines")
+    folder = tmp_path / "baselines" / "ppo"
+    folder.mkdir(parents=True)
+    source = POLICY_DIR / "baselines" / "ppo" / "button_press.policy"
+    shutil.copyfile(source, folder / "button_press.policy")
+    before = {"file": "button_press.policy", "sha256": file_sha256(source), "commands": ["twincell train A"],
+              "command": "twincell train A; then ship", "cell_steps": 1000, "wall_clock_s": 2.0,
+              "cell_steps_by_stage": {"kinematic": 1000, "twin": 0}, "env": {"mode": "pure"}}
+    (folder / "manifest.json").write_text(json.dumps({"policies": {"button_press": before}}))
+
+    shipped = folder / "button_press.policy"
+    fine = f"twincell train --task button_press --mode pure --backend twin --steps 2000 --init {shipped} -o R --json"
+    _finished_run(tmp_path / "fine", fine, source)
+    entry = ship_run("button_press", "ppo", tmp_path / "fine", 2, None, tmp_path / "fine" / "eval.json")
+    assert entry["commands"] == ["twincell train A", fine]
+    assert entry["cell_steps"] == 3000 and entry["cell_steps_by_stage"] == {"kinematic": 1000, "twin": 2000}
+    assert entry["wall_clock_s"] == 5.0 and "twin" in entry["reproducible"]
+    assert entry["command"].startswith(before["command"] + "; then " + fine)
+
+    # started from another file (the shipped one has changed since): the run alone is the recipe
+    other = tmp_path / "other.policy"
+    other.write_bytes(b"not the shipped policy")
+    alone = f"twincell train --task button_press --mode pure --steps 2000 --init {other} -o R --json"
+    _finished_run(tmp_path / "alone", alone, source)
+    entry = ship_run("button_press", "ppo", tmp_path / "alone", 2, None, tmp_path / "alone" / "eval.json")
+    assert entry["commands"] == [alone] and entry["cell_steps_by_stage"] == {"kinematic": 2000, "twin": 0}
