@@ -186,16 +186,16 @@ def ship_run(task: str, method: str, run: Path, episodes: int, scenario: str | N
     if before is None:
         return _package(task, method, [summary], [summary["command"]], f"{summary['command']}; then {then}",
                         run / "policy.policy", episodes, False, cell, evaluated)
-    # A fine-tune of the shipped file: the recipe is that file's own, then this run (its --init names the first
-    # stage's policy), and the stages' budgets add up.
+    # A fine-tune of the shipped file: the recipe is that file's own (which ends by shipping it where this run's
+    # --init found it), then this run; the stages' budgets add up.
     args = shlex.split(summary["command"])
     backend = args[args.index("--backend") + 1] if "--backend" in args else "kinematic"
     first = {**{k: before[k] for k in ("cell_steps", "wall_clock_s", "env")}, "by_stage": before["cell_steps_by_stage"]}
     stage = {**summary, "by_stage": {backend: summary["cell_steps"]}}
+    twin_stage = first["by_stage"].get("twin", 0) > 0 or backend == "twin"
     return _package(task, method, [first, stage], [*before["commands"], summary["command"]],
-                    f"{before['command']}; then {summary['command']} (--init: the policy of the command before); then "
-                    f"{then}", run / "policy.policy", episodes, first["by_stage"].get("twin", 0) > 0 or
-                    backend == "twin", cell, evaluated)
+                    f"{before['command']}; then {summary['command']}; then {then}", run / "policy.policy", episodes,
+                    twin_stage, cell, evaluated)
 
 
 def _shipped_init(command: str, method: str, task: str, scenario: str | None) -> dict | None:
