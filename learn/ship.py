@@ -97,14 +97,15 @@ def evaluate_shipped(task: str, policy: Path, episodes: int, method: str, cell: 
 
 
 def _package(task: str, method: str, stages: list[dict], commands: list[str], command: str, final: Path,
-             episodes: int, twin_stage: bool, cell: list[str] = (), evaluated: Path | None = None) -> dict:
+             episodes: int, twin_stage: bool, cell: list[str] = (), evaluated: Path | None = None,
+             curve: Path | None = None) -> dict:
     """Copy a trained policy (and its learning curve) into the method's folder, evaluate it in the twin (in the
     cell ``cell`` names: ``--obstacle``, ``--motion``), and return its manifest entry."""
     folder = method_dir(method, _scenario(cell))
     folder.mkdir(parents=True, exist_ok=True)
     shipped = folder / f"{task}.policy"
     shutil.copyfile(final, shipped)
-    curve = final.parent / "learning_curve.csv"
+    curve = curve or final.parent / "learning_curve.csv"
     if curve.is_file():  # Fig. 9 and Fig. 13 plot these
         thin_curve(curve, folder / f"{task}_learning_curve.csv")
     if evaluated is None:
@@ -182,32 +183,59 @@ def ship_run(task: str, method: str, run: Path, episodes: int, scenario: str | N
                          "same --obstacle and --motion")
     extra = " " + " ".join(cell) if cell else ""
     then = f"python -m learn.ship --method {method} --tasks {task}{extra} --from {run}"
-    before = _shipped_init(summary["command"], method, task, scenario)
+    before = _shipped_start(summary, run, method, task, scenario)
     if before is None:
         return _package(task, method, [summary], [summary["command"]], f"{summary['command']}; then {then}",
                         run / "policy.policy", episodes, False, cell, evaluated)
     # A fine-tune of the shipped file: the recipe is that file's own (which ends by shipping it where this run's
-    # --init found it), then this run; the stages' budgets add up.
+    # --init found it), then this run; the stages' budgets add up and so do their learning curves.
     args = shlex.split(summary["command"])
     backend = args[args.index("--backend") + 1] if "--backend" in args else "kinematic"
     first = {**{k: before[k] for k in ("cell_steps", "wall_clock_s", "env")}, "by_stage": before["cell_steps_by_stage"]}
     stage = {**summary, "by_stage": {backend: summary["cell_steps"]}}
+    curve = join_curves(method_dir(method, scenario) / f"{task}_learning_curve.csv", run / "learning_curve.csv",
+                        run / "recipe_learning_curve.csv")
     twin_stage = first["by_stage"].get("twin", 0) > 0 or backend == "twin"
     return _package(task, method, [first, stage], [*before["commands"], summary["command"]],
                     f"{before['command']}; then {summary['command']}; then {then}", run / "policy.policy", episodes,
-                    twin_stage, cell, evaluated)
+                    twin_stage, cell, evaluated, curve)
 
 
-def _shipped_init(command: str, method: str, task: str, scenario: str | None) -> dict | None:
-    """The manifest entry of the shipped file a training command started from (``--init``), if it did."""
-    args = shlex.split(command)
+def _shipped_start(summary: dict, run: Path, method: str, task: str, scenario: str | None) -> dict | None:
+    """The manifest entry of the shipped file a run started from (``--init``), if it did; a run already shipped is
+    refused (its entry is the run's own now, and chaining it onto itself would double its recipe)."""
+    args = shlex.split(summary["command"])
     if "--init" not in args:
         return None
     init = Path(args[args.index("--init") + 1])
+    started = summary.get("init_sha256") or (file_sha256(init) if init.is_file() else None)  # older runs: the path's
     entry = read_manifest(method, scenario).get("policies", {}).get(task)
-    if entry is None or not init.is_file() or file_sha256(init) != entry["sha256"]:
+    if entry is not None and entry["sha256"] == file_sha256(run / "policy.policy"):
+        raise SystemExit(f"ship: {run} is the shipped {task} policy already; `--eval-only` re-evaluates it")
+    return entry if entry is not None and started == entry["sha256"] else None
+
+
+def join_curves(first: Path, second: Path, target: Path) -> Path | None:
+    """One learning curve of a two-stage recipe: the second stage's rows after the first's, its counters (cell and
+    agent steps, episodes, wall-clock) carried on from the first's last row."""
+    import csv
+
+    if not (first.is_file() and second.is_file()):
         return None
-    return entry
+    with open(first, newline="") as f:
+        reader = csv.DictReader(f)
+        fields, rows = reader.fieldnames, list(reader)
+    with open(second, newline="") as f:
+        more = list(csv.DictReader(f))
+    counters = [k for k in ("cell_steps", "agent_steps", "episodes", "wall_s") if k in fields]
+    last = {k: float(rows[-1][k]) for k in counters} if rows else dict.fromkeys(counters, 0.0)
+    for row in more:
+        rows.append({**row, **{k: f"{last[k] + float(row[k]):.10g}" for k in counters}})
+    with open(target, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    return target
 
 
 def reproducibility(twin_stage: bool) -> dict:

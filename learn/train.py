@@ -222,12 +222,14 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, command: 
             gamma=0.95, learning_starts=2_000, train_freq=1, gradient_steps=1,
             ent_coef="auto" if config.ent_coef is None else config.ent_coef, seed=config.seed, device="cpu",
             policy_kwargs=policy_kwargs)
+    started_from = {}
     if config.init is not None:
         if config.algo != "ppo":
             raise ConfigError("--init seeds PPO only")
-        from learn.policy import load_policy, warm_start
+        from learn.policy import file_sha256, load_policy, warm_start
 
         warm_start(model.policy, load_policy(config.init, config.env.task))
+        started_from = {"init_sha256": file_sha256(config.init)}  # which file it was: a path's file may be replaced
     start = time.perf_counter()
     try:
         model.learn(total_timesteps=config.steps, callback=Hook())
@@ -241,7 +243,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, command: 
     summary = {"policy": str(policy_path), "task": config.env.task, "algo": config.algo, "mode": config.env.planner.mode,
                "cell_steps": recorder.cell_steps, "agent_steps": recorder.agent_steps,
                "episodes": len(recorder.episodes), "wall_clock_s": round(wall, 1), "seed": config.seed,
-               "command": command or " ".join(sys.argv), "env": config.env.to_dict(), **hyper}
+               "command": command or " ".join(sys.argv), "env": config.env.to_dict(), **hyper, **started_from}
     (out / "train.json").write_text(json.dumps(summary, indent=2))
     return summary
 

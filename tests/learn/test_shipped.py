@@ -134,14 +134,17 @@ def test_a_runs_own_evaluation_is_taken_only_for_its_task_size_and_a_policy_no_n
         _evaluation_of(evaluated, policy, "cube_push", 200)
 
 
-def _finished_run(path, command: str, source) -> None:
-    """A run folder as ``twincell train`` leaves it (a policy, train.json) and its own 2-episode evaluation."""
+def _finished_run(path, command: str, source, **summary) -> None:
+    """A run folder as ``twincell train`` leaves it (a policy, its curve, train.json) and its own 2-episode
+    evaluation."""
     path.mkdir(parents=True)
     shutil.copyfile(source, path / "policy.policy")
+    (path / "learning_curve.csv").write_text("cell_steps,agent_steps,episodes,success_rate,wall_s\n1000,900,4,0.5,1.5\n"
+                                             "2000,1800,9,0.75,3.0\n")
     env = {"task": "button_press", "mode": "pure", "obstacle": "plate", "motion": "1d"}
     (path / "train.json").write_text(json.dumps({"task": "button_press", "algo": "ppo", "mode": "pure",
                                                  "cell_steps": 2000, "wall_clock_s": 3.0, "env": env,
-                                                 "command": command}))
+                                                 "command": command, **summary}))
     (path / "eval.json").write_text(json.dumps({"task": "button_press", "episodes": 2, "success_rate": 0.5}))
 
 
@@ -153,25 +156,37 @@ def test_a_fine_tune_of_the_shipped_file_ships_as_its_recipe_then_the_run(tmp_pa
     folder = tmp_path / "baselines" / "ppo"
     folder.mkdir(parents=True)
     source = POLICY_DIR / "baselines" / "ppo" / "button_press.policy"
-    shutil.copyfile(source, folder / "button_press.policy")
+    shipped = folder / "button_press.policy"
+    shutil.copyfile(source, shipped)
+    (folder / "button_press_learning_curve.csv").write_text("cell_steps,agent_steps,episodes,success_rate,wall_s\n"
+                                                            "1000,1000,5,0.25,2.0\n")
     before = {"file": "button_press.policy", "sha256": file_sha256(source), "commands": ["twincell train A"],
               "command": "twincell train A; then ship", "cell_steps": 1000, "wall_clock_s": 2.0,
               "cell_steps_by_stage": {"kinematic": 1000, "twin": 0}, "env": {"mode": "pure"}}
     (folder / "manifest.json").write_text(json.dumps({"policies": {"button_press": before}}))
 
-    shipped = folder / "button_press.policy"
+    def ship(run):
+        entry = ship_run("button_press", "ppo", run, 2, None, run / "eval.json")
+        manifest = json.loads((folder / "manifest.json").read_text())
+        manifest["policies"]["button_press"] = entry  # as learn.ship's main writes it
+        (folder / "manifest.json").write_text(json.dumps(manifest))
+        return entry
+
     fine = f"twincell train --task button_press --mode pure --backend twin --steps 2000 --init {shipped} -o R --json"
-    _finished_run(tmp_path / "fine", fine, source)
-    entry = ship_run("button_press", "ppo", tmp_path / "fine", 2, None, tmp_path / "fine" / "eval.json")
+    tuned = POLICY_DIR / "baselines" / "ppo" / "drawer_open.policy"  # stands for the fine-tune's output
+    _finished_run(tmp_path / "fine", fine, tuned, init_sha256=file_sha256(source))
+    entry = ship(tmp_path / "fine")
     assert entry["commands"] == ["twincell train A", fine]
     assert entry["cell_steps"] == 3000 and entry["cell_steps_by_stage"] == {"kinematic": 1000, "twin": 2000}
     assert entry["wall_clock_s"] == 5.0 and "twin" in entry["reproducible"]
     assert entry["command"].startswith(before["command"] + "; then " + fine)
+    curve = (folder / "button_press_learning_curve.csv").read_text().splitlines()
+    assert curve[1:] == ["1000,1000,5,0.25,2.0", "2000,1900,9,0.5,3.5", "3000,2800,14,0.75,5"]  # carried on
+    with pytest.raises(SystemExit, match="shipped button_press policy already"):
+        ship(tmp_path / "fine")  # the same run again would chain the recipe onto itself
 
-    # started from another file (the shipped one has changed since): the run alone is the recipe
-    other = tmp_path / "other.policy"
-    other.write_bytes(b"not the shipped policy")
-    alone = f"twincell train --task button_press --mode pure --steps 2000 --init {other} -o R --json"
-    _finished_run(tmp_path / "alone", alone, source)
-    entry = ship_run("button_press", "ppo", tmp_path / "alone", 2, None, tmp_path / "alone" / "eval.json")
+    # started from another file than the one shipped now: the run alone is the recipe
+    alone = f"twincell train --task button_press --mode pure --steps 2000 --init {shipped} -o R --json"
+    _finished_run(tmp_path / "alone", alone, source, init_sha256="0" * 64)
+    entry = ship(tmp_path / "alone")
     assert entry["commands"] == [alone] and entry["cell_steps_by_stage"] == {"kinematic": 2000, "twin": 0}

@@ -30,6 +30,19 @@ def test_same_seed_same_policy_and_the_run_folder_is_complete(tmp_path):
     c = train(TrainConfig(env=EnvConfig(spec=CellSpec(task="button_press")), steps=12_000, seed=6, n_envs=16), tmp_path / "c",
               progress=False)
     assert not all(torch.equal(x, y) for x, y in zip(_weights(a["policy"]), _weights(c["policy"])))
+    assert "init_sha256" not in a
+
+
+def test_a_run_from_a_policy_file_records_which_file_it_was(tmp_path):
+    from learn.policy import file_sha256
+
+    first = train(TrainConfig(env=EnvConfig(spec=CellSpec(task="button_press")), steps=2048, seed=5, n_envs=16,
+                              rollout=2048), tmp_path / "a", progress=False)
+    sha = file_sha256(first["policy"])
+    then = train(TrainConfig(env=EnvConfig(spec=CellSpec(task="button_press")), steps=2048, seed=5, n_envs=16,
+                             rollout=2048, init=first["policy"]), tmp_path / "b", progress=False)
+    assert then["init_sha256"] == sha
+    assert json.loads((tmp_path / "b" / "train.json").read_text())["init_sha256"] == sha
 
 
 def test_sac_trains_and_its_policy_loads_squashed(tmp_path):
