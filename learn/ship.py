@@ -136,9 +136,11 @@ def _scenario(cell: list[str]) -> str | None:
 
 def ship(task: str, runs: Path, kinematic_steps: int, twin_steps: int, episodes: int, seed: int,
          method: str = "adaptive_ppo", obstacle: str = "plate", motion: str = "1d",
-         fidelity: CellFidelity = CellFidelity(), task_zone: float = 0.0) -> dict:
+         fidelity: CellFidelity = CellFidelity(), task_zone: float = 0.0, hyper: tuple[str, ...] = ()) -> dict:
+    """``hyper``: ``twincell train`` flags of the learner's settings (``--learning-rate 1e-3``: a sweep's winner), for
+    every stage."""
     cell = _cell(obstacle, motion)
-    flags = METHODS[method] + cell
+    flags = METHODS[method] + cell + list(hyper)
     name = "_".join([task] + ([method] if method != "adaptive_ppo" else []) + ([_scenario(cell)] if cell else []))
     # Trained on the paper's switch (``task_zone`` 0: the policy is asked whenever D_ro <= D_T, near the target too),
     # as the shipped 1D files were, or on the sessions' (the zone everywhere, 1.5), which every evaluation runs;
@@ -155,7 +157,8 @@ def ship(task: str, runs: Path, kinematic_steps: int, twin_steps: int, episodes:
     final = runs / name / "policy.policy" if fine_summary else runs / f"{name}_kinematic" / "policy.policy"
     stages = [pre_summary] + ([fine_summary] if fine_summary else [])
     extra = (f" --method {method}" if method != "adaptive_ppo" else "") + (" " + " ".join(cell) if cell else "") + \
-        "".join(" " + flag for flag in fidelity.flags()) + (f" --task-zone {zone}" if task_zone else "")
+        "".join(" " + flag for flag in fidelity.flags()) + (f" --task-zone {zone}" if task_zone else "") + \
+        "".join(" " + flag for flag in hyper)
     return _package(task, method, stages, ["twincell " + " ".join(pre)] + (["twincell " + " ".join(fine)] if fine_summary else []),
                     f"python -m learn.ship{extra} --tasks {task} --kinematic-steps {kinematic_steps} --twin-steps "
                     f"{twin_steps}", final, episodes, twin_steps > 0, cell)
@@ -238,6 +241,12 @@ def join_curves(first: Path, second: Path, target: Path) -> Path | None:
     return target
 
 
+def _hyper_flags(args: argparse.Namespace) -> tuple[str, ...]:
+    """The learner's settings given on the command line, as ``twincell train`` flags (none: the method's own)."""
+    given = {"--learning-rate": args.learning_rate, "--ent-coef": args.ent_coef, "--rollout": args.rollout}
+    return tuple(x for flag, value in given.items() if value is not None for x in (flag, f"{value:g}"))
+
+
 def reproducibility(twin_stage: bool) -> dict:
     """What a manifest entry says of re-running its commands on another machine (docs/determinism.md)."""
     from twincell import numerics
@@ -269,6 +278,9 @@ def main() -> None:
     parser.add_argument("--task-zone", type=float, default=0.0, metavar="M",
                         help="the switch the policies train on (twincell train --task-zone): 0, the paper's (default, "
                              "as the 1D files were shipped); 1.5, the zone everywhere, as every evaluation and session")
+    parser.add_argument("--learning-rate", type=float, help="the learner's initial learning rate (twincell train)")
+    parser.add_argument("--ent-coef", type=float, help="the entropy coefficient (twincell train)")
+    parser.add_argument("--rollout", type=int, help="PPO's rollout in transitions (twincell train)")
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--from", dest="run", metavar="RUN",
@@ -282,6 +294,8 @@ def main() -> None:
     tasks = TASK_NAMES if args.tasks == ["all"] else args.tasks
     if args.run and len(tasks) != 1:
         parser.error("--from RUN packages one task's run: name that one task with --tasks")
+    if (args.run or args.eval_only) and _hyper_flags(args):
+        parser.error("--learning-rate, --ent-coef and --rollout set a training: leave them out with --from and --eval-only")
     scenario = scenario_name(args.obstacle, args.motion)
     manifest = read_manifest(args.method, scenario)
     path = method_dir(args.method, scenario) / "manifest.json"
@@ -302,7 +316,7 @@ def main() -> None:
             entry = ship(task, Path(args.runs), args.kinematic_steps, args.twin_steps, args.episodes, args.seed,
                          args.method, args.obstacle, args.motion,
                          CellFidelity(collision_checks=args.collision_checks, speed_limit=args.speed_limit),
-                         args.task_zone)
+                         args.task_zone, _hyper_flags(args))
         # Read again just before writing: another ship of the same folder (another task, trained meanwhile) may have
         # written its entry since this one started, and it must not be lost.
         manifest = read_manifest(args.method, scenario)

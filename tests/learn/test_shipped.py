@@ -190,3 +190,17 @@ def test_a_fine_tune_of_the_shipped_file_ships_as_its_recipe_then_the_run(tmp_pa
     _finished_run(tmp_path / "alone", alone, source, init_sha256="0" * 64)
     entry = ship(tmp_path / "alone")
     assert entry["commands"] == [alone] and entry["cell_steps_by_stage"] == {"kinematic": 2000, "twin": 0}
+
+
+def test_ship_passes_the_learners_settings_to_training_and_refuses_them_without_one(monkeypatch, capsys):
+    import argparse
+    import sys
+
+    from learn import ship
+
+    args = argparse.Namespace(learning_rate=1e-3, ent_coef=None, rollout=20480)
+    assert ship._hyper_flags(args) == ("--learning-rate", "0.001", "--rollout", "20480")
+    monkeypatch.setattr(sys, "argv", ["ship", "--tasks", "button_press", "--eval-only", "--learning-rate", "1e-3"])
+    with pytest.raises(SystemExit) as exit_:
+        ship.main()
+    assert exit_.value.code == 2 and "leave them out with --from and --eval-only" in capsys.readouterr().err
