@@ -211,7 +211,8 @@ def _shipped_start(summary: dict, run: Path, method: str, task: str, scenario: s
     if "--init" not in args:
         return None
     init = Path(args[args.index("--init") + 1])
-    started = summary.get("init_sha256") or (file_sha256(init) if init.is_file() else None)  # older runs: the path's
+    # a run from before train.json recorded the file's checksum: the file at its path now
+    started = summary.get("init_sha256") or (file_sha256(init) if init.is_file() else None)
     entry = read_manifest(method, scenario).get("policies", {}).get(task)
     if entry is not None and entry["sha256"] == file_sha256(run / "policy.policy"):
         raise SystemExit(f"ship: {run} is the shipped {task} policy already; `--eval-only` re-evaluates it")
