@@ -25,6 +25,7 @@ import csv
 import datetime
 import hashlib
 import json
+import math
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -564,9 +565,10 @@ register("seeds", "Seed variance: adaptive PPO over 5 training seeds", lambda: _
          lambda inputs, train=False: _grid_compute(_seed_cells(), train), _seeds_render)
 
 
-# The baselines' sweep: the obvious hyper-parameters of each baseline, one at a time from its Table 2 settings, on the
-# task where the PPO baselines fall furthest short of the paper (drawer_open), 1M cell steps in the kinematic cell,
-# seed 0, each evaluated on 100 twin episodes. The winner is the highest success (ties: the Table 2 settings).
+# The baselines' sweep: the obvious hyper-parameters of each baseline, one at a time from its Table 2 settings, on
+# drawer_open (both PPO baselines fall about 30 points short of the paper there, and its runs are the quickest of the
+# tasks where they do), 1M cell steps in the kinematic cell, seed 0, each evaluated on 100 twin episodes. The best is
+# the highest success; it beats the Table 2 settings only by more than twice the standard error of the difference.
 SWEEP_TASK = "drawer_open"
 SWEEP_STEPS = 1_000_000
 SWEEP_EPISODES = 100
@@ -593,7 +595,8 @@ def _sweep_render(result: dict, out: Path) -> str:
              f"3e-4 decaying to 0, no entropy bonus, a rollout of 10,240 transitions; SAC: learning rate 3e-4, entropy "
              f"tuned to its target): {SWEEP_TASK}, {SWEEP_STEPS:,} cell steps in the kinematic cell, seed 0, "
              f"{SWEEP_EPISODES} twin episodes a cell. Success (collision, overtime); **bold**: the method's best "
-             "(ties go to the Table 2 settings).", ""]
+             "(ties go to the Table 2 settings), which beats them only by more than twice the standard error of the "
+             "difference.", ""]
     verdicts = []
     for method, learner in SWEEP_METHODS.items():
         names = list(SWEEP_SETTINGS[learner])
@@ -607,8 +610,13 @@ def _sweep_render(result: dict, out: Path) -> str:
                   "| success | " + " | ".join(f"**{t}**" if n == best else t for n, t in zip(names, row)) + " |", ""]
         if best is not None:
             gain = done[best] - done["paper's"]
-            verdicts.append(f"{METHOD_NAMES[method]}: " + ("the Table 2 settings stand" if best == "paper's" else
-                                                           f"{best}, {gain:+.1%} over the Table 2 settings"))
+            # a gain inside twice the standard error of the difference is noise at this many episodes
+            noise = 2 * math.hypot(cells[best].get("success_se", 0.0), cells["paper's"].get("success_se", 0.0))
+            verdicts.append(f"{METHOD_NAMES[method]}: " + (
+                "the Table 2 settings stand" if best == "paper's" else
+                f"{best}, {gain:+.1%} over the Table 2 settings" if gain > noise else
+                f"the Table 2 settings stand (the best, {best}, is {gain:+.1%}: within twice the standard error of "
+                f"the difference, {noise:.1%})"))
     lines.append("The best of each swept method: " + ("; ".join(verdicts) if verdicts else "none swept in full yet") + ".")
     return "\n".join(lines + _missing(result, _sweep_cells()))
 

@@ -157,4 +157,11 @@ def test_the_sweep_varies_one_setting_at_a_time_and_names_each_methods_best(pape
     assert "Not trained yet" in page
 
     result["cells"]["ppo@lr 1e-3"] = ev(0.5)  # a tie: the Table 2 settings stand
-    assert "PPO: the Table 2 settings stand" in paper._sweep_render(result, paper.CACHE)
+    assert "PPO: the Table 2 settings stand." in paper._sweep_render(result, paper.CACHE)
+    result["cells"]["ppo@lr 1e-3"] = ev(0.75)
+    for name in ("lr 1e-3", "paper's"):  # 100 episodes each: SE 4.3% and 5.0%, twice the difference's 13.2%
+        result["cells"][f"ppo@{name}"]["evaluation"]["success_se"] = 0.043 if name == "lr 1e-3" else 0.05
+    assert "PPO: lr 1e-3, +25.0% over" in paper._sweep_render(result, paper.CACHE)
+    result["cells"]["ppo@lr 1e-3"]["evaluation"]["success_rate"] = 0.6
+    assert ("PPO: the Table 2 settings stand (the best, lr 1e-3, is +10.0%: within twice the standard error of the "
+            "difference, 13.2%)") in paper._sweep_render(result, paper.CACHE)
