@@ -174,8 +174,8 @@ def ship_run(task: str, method: str, run: Path, episodes: int, scenario: str | N
     if summary["task"] != task:
         raise SystemExit(f"ship: {run} trained {summary['task']}, not {task}")
     flags = METHODS[method]
-    expected = (flags[flags.index("--algo") + 1] if "--algo" in flags else "ppo", "pure" if "pure" in flags else "adaptive")
-    action = flags[flags.index("--action") + 1] if "--action" in flags else "step"
+    expected = (_flag(flags, "--algo", "ppo"), "pure" if "pure" in flags else "adaptive")
+    action = _flag(flags, "--action", "step")
     trained = (summary["algo"], summary["mode"], summary["env"].get("action", "step"))
     if trained != (*expected, action):
         raise SystemExit(f"ship: {run} trained {trained[0]} in mode {trained[1]} with {trained[2]} actions, but --method "
@@ -186,14 +186,14 @@ def ship_run(task: str, method: str, run: Path, episodes: int, scenario: str | N
                          "same --obstacle and --motion")
     extra = " " + " ".join(cell) if cell else ""
     then = f"python -m learn.ship --method {method} --tasks {task}{extra} --from {run}"
-    before = _shipped_start(summary, run, method, task, scenario)
+    args = shlex.split(summary["command"])
+    before = _shipped_start(args, summary, run, method, task, scenario)
     if before is None:
         return _package(task, method, [summary], [summary["command"]], f"{summary['command']}; then {then}",
                         run / "policy.policy", episodes, False, cell, evaluated)
     # A fine-tune of the shipped file: the recipe is that file's own (which ends by shipping it where this run's
     # --init found it), then this run; the stages' budgets add up and so do their learning curves.
-    args = shlex.split(summary["command"])
-    backend = args[args.index("--backend") + 1] if "--backend" in args else "kinematic"
+    backend = _flag(args, "--backend", "kinematic")
     first = {**{k: before[k] for k in ("cell_steps", "wall_clock_s", "env")}, "by_stage": before["cell_steps_by_stage"]}
     stage = {**summary, "by_stage": {backend: summary["cell_steps"]}}
     curve = join_curves(method_dir(method, scenario) / f"{task}_learning_curve.csv", run / "learning_curve.csv",
@@ -204,13 +204,19 @@ def ship_run(task: str, method: str, run: Path, episodes: int, scenario: str | N
                     twin_stage, cell, evaluated, curve)
 
 
-def _shipped_start(summary: dict, run: Path, method: str, task: str, scenario: str | None) -> dict | None:
-    """The manifest entry of the shipped file a run started from (``--init``), if it did; a run already shipped is
-    refused (its entry is the run's own now, and chaining it onto itself would double its recipe)."""
-    args = shlex.split(summary["command"])
+def _flag(args: list[str], name: str, default: str | None = None) -> str | None:
+    """The value a command's flag ``name`` was given, or ``default`` where the command leaves it out."""
+    return args[args.index(name) + 1] if name in args else default
+
+
+def _shipped_start(args: list[str], summary: dict, run: Path, method: str, task: str,
+                   scenario: str | None) -> dict | None:
+    """The manifest entry of the shipped file a run (its train command's ``args``) started from (``--init``), if it
+    did; a run already shipped is refused (its entry is the run's own now, and chaining it onto itself would double
+    its recipe)."""
     if "--init" not in args:
         return None
-    init = Path(args[args.index("--init") + 1])
+    init = Path(_flag(args, "--init"))
     # a run from before train.json recorded the file's checksum: the file at its path now
     started = summary.get("init_sha256") or (file_sha256(init) if init.is_file() else None)
     entry = read_manifest(method, scenario).get("policies", {}).get(task)
