@@ -5,8 +5,9 @@ with ``CellFidelity.speed_limit``, at the joints' rated speed as in the twin; th
 function as the twin, D_ro uses the same key vertices, and collision is the robot's collision boxes against the
 obstacle box. The fixtures are modelled kinematically: a grabbed object rides with the gripper, the drawer opens
 as far as the gripper pulls it, the switch follows the gripper around its pivot, the button goes down under the
-fingertips, the cube is pushed ahead of the fingers. Evaluation runs in the SAPIEN twin; this model exists so
-that training fits the budget.
+fingertips, the cube is pushed ahead of the fingers (and, with ``CellFidelity.contacts``, pick_place's part is taken
+only from between the fingers, and fingers landing on the cube knock it over). Evaluation runs in the SAPIEN twin;
+this model exists so that training fits the budget.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ __all__ = ["KinematicCell", "BatchState", "CellFidelity"]
 _DT = 0.05
 _FINGER_SPEED = 0.008  # m per control step, about the twin's finger drive
 _GRASP_TOLERANCE = 0.004
+_GRASP_REACH = 0.01  # m off the TCP across the fingers and along them a closing grasp still takes (contacts)
 
 
 def _down_poses(position: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -49,18 +51,27 @@ class CellFidelity:
     only, where a link can cross the 3 mm plate unseen between two tests; the twin's contacts see every crossing).
     ``speed_limit``: the joints move at most their rated speed a step, a branch change carried through, as the twin's
     ``planning.control.JointMotion`` moves them; without it the arm is at each IK solution at once, a step the twin
-    takes several for (in 3D, 29% of the shipped button_press policy's steps)."""
+    takes several for (in 3D, 29% of the shipped button_press policy's steps). ``contacts``: the fingers meet the
+    parts as the twin's physics has them where this cell was seen to allow what the twin does not: pick_place's part
+    is taken only from between the fingers as they close past it (shut beforehand they land on it; up to
+    ``_GRASP_REACH`` off the TCP it is still caught), fingers coming down onto cube_push's cube knock it over, and a
+    push needs the fingers' centre on the cube's face. A pure policy learns what only this cell allows (a SAC
+    cube_push policy succeeds in 43% of kinematic episodes, 13% with contacts, 2% in the twin); the adaptive split
+    leaves manipulation to the geometry planner, which opens, comes to the part, closes and pushes from behind
+    either way."""
 
     collision_checks: int = 1
     speed_limit: bool = False
+    contacts: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.collision_checks, bool) or not isinstance(self.collision_checks, int) or \
                 self.collision_checks < 1:
             raise ConfigError(f"--collision-checks (collision tests per control step) must be a whole number >= 1 (1: "
                               f"at the step's end only), got {self.collision_checks!r}")
-        if not isinstance(self.speed_limit, bool):
-            raise ConfigError(f"speed_limit must be true or false, got {self.speed_limit!r}")
+        for name in ("speed_limit", "contacts"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
 
     def header(self) -> dict:
         """The settings that differ from the defaults, for a policy file's header (a default run's is as it was)."""
@@ -69,7 +80,7 @@ class CellFidelity:
     def flags(self) -> list[str]:
         """The same as ``twincell train`` flags."""
         return ((["--collision-checks", str(self.collision_checks)] if self.collision_checks != 1 else [])
-                + (["--speed-limit"] if self.speed_limit else []))
+                + (["--speed-limit"] if self.speed_limit else []) + (["--contacts"] if self.contacts else []))
 
 
 @dataclass
@@ -109,6 +120,7 @@ class KinematicCell:
         self.tcp_z = np.full(n, zu3.HOME_TCP[2])
         self.pending, self.carrying = np.tile(zu3.HOME_Q, (n, 1)), z(n, bool)  # a carried joint move (speed_limit)
         self.finger = np.full(n, zu3.FINGER_TRAVEL)
+        self.close_from = np.full(n, zu3.FINGER_TRAVEL)  # the fingers' opening when the close began (contacts)
         self.open_cmd = np.ones(n, bool)
         self.t, self.steps = z(n), z(n, int)
         self.start, self.vel, self.low, self.high = z((n, 3)), z((n, 3)), z((n, 3)), z((n, 3))
@@ -144,7 +156,7 @@ class KinematicCell:
         self.q[rows] = zu3.HOME_Q
         self.tcp_z[rows], self.carrying[rows] = zu3.HOME_TCP[2], False
         self.prev_x[rows] = zu3.HOME_TCP[0]
-        self.finger[rows] = zu3.FINGER_TRAVEL
+        self.finger[rows] = self.close_from[rows] = zu3.FINGER_TRAVEL
         self.open_cmd[rows] = True
         self.t[rows], self.steps[rows] = 0.0, 0
         self.held[rows], self.collided[rows], self.success[rows], self.fallen[rows] = False, False, False, False
@@ -224,10 +236,12 @@ class KinematicCell:
         idx = np.flatnonzero(rows)
         if len(idx) == 0:
             return
-        q_before, finger_before = self.q[idx], self.finger[idx].copy()
+        q_before, finger_before, z_before = self.q[idx], self.finger[idx].copy(), self.tcp_z[idx].copy()
         q, ok = ik_nearest_batch(tcp_to_flange(tcp_goal[idx]), q_before)
         q = np.where(ok[:, None], np.clip(q, zu3.LOWER, zu3.UPPER), q_before)
         self.q[idx] = self._speed_limited(idx, q, ok) if self.fidelity.speed_limit else q
+        starts = self.open_cmd[idx] & ~gripper_open[idx]
+        self.close_from[idx[starts]] = self.finger[idx[starts]]
         self.open_cmd[idx] = gripper_open[idx]
         target_finger = np.where(gripper_open[idx], zu3.FINGER_TRAVEL, 0.0)
         self.finger[idx] += np.clip(target_finger - self.finger[idx], -_FINGER_SPEED, _FINGER_SPEED)
@@ -237,7 +251,9 @@ class KinematicCell:
         tcp = frames[:, 5].copy()
         tcp[:, :3, 3] += tcp[:, :3, 2] * zu3.TCP_OFFSET
         self.tcp_z[idx] = tcp[:, 2, 3]
-        self._update_task(idx, tcp)
+        if self.fidelity.contacts:
+            self._contacts(idx, frames, z_before)
+        self._update_task(idx, tcp, finger_before)
         self.prev_x[idx] = tcp[:, 0, 3]
         if self.obstacle is not None:
             hit = self._box_hits(idx, frames, self.finger[idx], self.t[idx])
@@ -267,7 +283,26 @@ class KinematicCell:
         self.carrying[idx] = (carrying | starts) & ~np.all(limited == self.pending[idx], axis=1)
         return limited
 
-    def _update_task(self, idx: np.ndarray, tcp: np.ndarray) -> None:
+    def _contacts(self, idx: np.ndarray, frames: np.ndarray, z_before: np.ndarray) -> None:
+        """cube_push: fingers that come down onto the cube's top (their tips above it before the step, inside its box
+        after) knock it over: in the twin they land on it and PhysX tips or shoots it off (traced in pure PPO's and
+        SAC's twin episodes), a push that can no longer succeed. Without this the cell slides the cube out from under
+        them, and the push goes on as if the fingers had come from behind."""
+        if self.task != "cube_push":
+            return
+        above = z_before - FINGERTIP_BELOW_TCP >= 2 * CubePush.HALF - 1e-3
+        if not above.any():
+            return
+        names, _, halves = collision_boxes()
+        fingers = [b for b, name in enumerate(names) if name.startswith("finger")]
+        boxes = box_poses(frames, self.finger[idx])[fingers].reshape(len(fingers) * len(idx), 4, 4)
+        cube = np.tile(np.eye(4), (len(idx), 1, 1))
+        cube[:, :3, 3] = self.target[idx]
+        hit = distance.box_box_overlap(boxes, np.repeat(halves[fingers], len(idx), axis=0),
+                                       np.tile(cube, (len(fingers), 1, 1)), np.full((len(boxes), 3), CubePush.HALF))
+        self.fallen[idx[above & hit.reshape(len(fingers), len(idx)).any(axis=0)]] = True
+
+    def _update_task(self, idx: np.ndarray, tcp: np.ndarray, finger_before: np.ndarray) -> None:
         p = tcp[:, :3, 3]
         grasp = self.grasp_position()[idx]
         d_gt = np.linalg.norm(p - grasp, axis=1)
@@ -275,7 +310,18 @@ class KinematicCell:
         if self.grasp_task:
             width = {"pick_place": np.where(self.is_cube[idx], CUBE_HALF, 0.010), "drawer_open": 0.0075,
                      "light_switch": 0.006}[self.task]
-            grabbed = closing & (self.finger[idx] <= width + 1e-3) & ((d_gt < _GRASP_TOLERANCE) | self.held[idx])
+            if self.fidelity.contacts and self.task == "pick_place":
+                # The part between the fingers as they close past its width, as the twin's fingers take whatever
+                # they sweep: it was inside their opening when the close began, and it is within _GRASP_REACH along
+                # and across them; shut beforehand they meet its top instead. Not for the handle and the lever: in
+                # the twin shut fingers hook the one and push the other, and with this rule the cell gave the PPO
+                # files that do so 2.5% and 20.5% where the twin gives 60.5% and 92.0%.
+                rel = np.einsum("nji,nj->ni", tcp[:, :3, :3], grasp - p)  # in the TCP's frame, x along the travel
+                at_part = (finger_before > width + 1e-3) & (np.abs(rel[:, 0]) + width < self.close_from[idx]) & \
+                    np.all(np.abs(rel[:, 1:]) < _GRASP_REACH, axis=1)
+            else:
+                at_part = d_gt < _GRASP_TOLERANCE
+            grabbed = closing & (self.finger[idx] <= width + 1e-3) & (at_part | self.held[idx])
             newly = grabbed & ~self.held[idx]
             self.offset[idx[newly]] = self.target[idx[newly]] - p[newly]
             self.held[idx] = grabbed
@@ -310,7 +356,10 @@ class KinematicCell:
             self.success[idx] = self.value[idx] >= ButtonPress.PRESS_FOR_SUCCESS
         else:  # cube_push: the closed fingers (2 cm thick along x) push the cube's far face or its near one
             c = self.target[idx]
-            band = (np.abs(p[:, 1] - c[:, 1]) < CubePush.HALF + 0.011) & (p[:, 2] - FINGERTIP_BELOW_TCP < 2 * CubePush.HALF)
+            # Across the face: the fingers (1.1 cm either side of the TCP) touching it at all, or with contacts their
+            # centre on it; a finger's edge on the cube's corner turns it in the twin rather than pushing it on.
+            reach = CubePush.HALF + (0.0 if self.fidelity.contacts else 0.011)
+            band = (np.abs(p[:, 1] - c[:, 1]) < reach) & (p[:, 2] - FINGERTIP_BELOW_TCP < 2 * CubePush.HALF)
             face = p[:, 0] - 0.01 - CubePush.HALF
             near_face = p[:, 0] + 0.01 + CubePush.HALF
             # Beside the face before this step (a 3.7 cm step can sweep past its centre in one go).
@@ -319,7 +368,8 @@ class KinematicCell:
             touching = behind | before
             self.target[idx, 0] = np.where(behind, np.minimum(c[:, 0], face),
                                            np.where(before, np.maximum(c[:, 0], near_face), c[:, 0]))
-            self.success[idx] = np.linalg.norm(self.target[idx, :2] - self._goal_centre()[idx, :2], axis=1) < 0.02
+            self.success[idx] = (np.linalg.norm(self.target[idx, :2] - self._goal_centre()[idx, :2], axis=1) < 0.02) \
+                & ~self.fallen[idx]
             manipulated = touching
         d_gt = np.linalg.norm(p - self.grasp_position()[idx], axis=1)
         self.stage[idx] = next_stage(self.stage[idx], d_gt < 0.003, manipulated, d_gt, self.grasp_task)

@@ -282,6 +282,8 @@ def main() -> None:
                         help="the kinematic stage's collision tests along each control step (twincell train)")
     parser.add_argument("--speed-limit", action="store_true",
                         help="the kinematic stage's joints at their rated speed, as in the twin (twincell train)")
+    parser.add_argument("--contacts", action="store_true",
+                        help="the kinematic stage's fixture contacts, as in the twin (twincell train)")
     parser.add_argument("--task-zone", type=float, default=0.0, metavar="M",
                         help="the switch the policies train on (twincell train --task-zone): 0, the paper's (default, "
                              "as the 1D files were shipped); 1.5, the zone everywhere, as every evaluation and session")
@@ -322,7 +324,8 @@ def main() -> None:
         else:
             entry = ship(task, Path(args.runs), args.kinematic_steps, args.twin_steps, args.episodes, args.seed,
                          args.method, args.obstacle, args.motion,
-                         CellFidelity(collision_checks=args.collision_checks, speed_limit=args.speed_limit),
+                         CellFidelity(collision_checks=args.collision_checks, speed_limit=args.speed_limit,
+                                      contacts=args.contacts),
                          args.task_zone, _hyper_flags(args))
         # Read again just before writing: another ship of the same folder (another task, trained meanwhile) may have
         # written its entry since this one started, and it must not be lost.

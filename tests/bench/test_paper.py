@@ -3,6 +3,7 @@ shown as stale, the page carries every entry, Table 2 reads the shipped manifest
 
 from __future__ import annotations
 
+import copy
 import importlib.util
 import sys
 from pathlib import Path
@@ -57,7 +58,10 @@ def test_table2_reads_every_shipped_manifest_and_marks_where_the_paper_is_beaten
     adaptive = result["rows"]["adaptive_ppo"]
     assert set(adaptive) == set(paper.TASKS) and all(c["episodes"] == 200 for c in adaptive.values())
     text = table2.render(result, tmp_path)
-    assert text.count("| Adaptive PPO |") == 1 and "not trained" in text  # the Improved rows are not trained yet
+    assert text.count("| Adaptive PPO |") == 1 and "not trained" not in text  # every cell ships a policy
+    missing = copy.deepcopy(result)
+    del missing["rows"]["improved_sac"]["cube_push"]
+    assert table2.render(missing, tmp_path).split("| Improved SAC")[1].split("\n")[0].endswith("| not trained |")
     beats = sum(c["success_rate"] >= paper.PAPER_TABLE2["adaptive_ppo"][t][0] for t, c in adaptive.items())
     assert text.split("| Adaptive PPO |")[1].split("\n")[0].count("**") == 2 * beats
     assert "python -m learn.ship" in text

@@ -131,13 +131,86 @@ def _script_cells(cell: KinematicCell, steps: int = 200) -> None:
         cell.step(~cell.success, goals, grip)
 
 
+@pytest.mark.parametrize("contacts", [False, True])
 @pytest.mark.parametrize("task", sorted(TASKS))
-def test_kinematic_cell_is_solved_by_the_geometry_planner_without_obstacle(task):
+def test_kinematic_cell_is_solved_by_the_geometry_planner_without_obstacle(task, contacts):
+    """The script opens, comes to the part and closes, and pushes from behind: the contacts never stop it."""
     n = 40
-    cell = KinematicCell(task, n, obstacle=None)
+    cell = KinematicCell(task, n, obstacle=None, fidelity=CellFidelity(contacts=contacts))
     cell.reset(np.ones(n, bool), np.arange(n))
     _script_cells(cell)
     assert cell.success.mean() >= 0.99
+
+
+def _move(cell: KinematicCell, position: np.ndarray, gripper_open: bool, steps: int = 12, yaw: float = 0.0) -> None:
+    for _ in range(steps):
+        cell.step(np.ones(1, bool), down_pose(position, yaw=yaw)[None], np.array([gripper_open]))
+
+
+def _pick(contacts: bool, open_there: bool, off: np.ndarray) -> KinematicCell:
+    """pick_place: come down over the part (``off`` from it in the gripper's frame, x along the fingers' travel),
+    close there and lift by 10 cm."""
+    cell = KinematicCell("pick_place", 1, obstacle=None, fidelity=CellFidelity(contacts=contacts))
+    cell.reset(np.ones(1, bool), np.zeros(1, int))
+    grasp = cell.observe().grasp_pose[0]
+    yaw = float(np.arctan2(grasp[1, 0], grasp[0, 0]))
+    at = grasp[:3, 3] + grasp[:3, :3] @ off
+    _move(cell, at + [0, 0, 0.08], open_there, yaw=yaw)
+    _move(cell, at, open_there, yaw=yaw)
+    _move(cell, at, False, steps=6, yaw=yaw)
+    _move(cell, at + [0, 0, 0.1], False, yaw=yaw)
+    return cell
+
+
+def test_with_contacts_shut_fingers_do_not_pick_the_part_up():
+    """Fingers shut before they reach pick_place's part: the cell's old rule (the TCP within 4 mm, the fingers
+    closed) lifted it; in the twin they land on its top. With contacts only fingers open over it close around it."""
+    for contacts in (False, True):
+        for open_there in (False, True):
+            cell = _pick(contacts, open_there, np.zeros(3))
+            lifted = bool(cell.held[0] and cell.target[0, 2] > cell.half_height[0] + 0.09)
+            assert lifted is (open_there or not contacts), (contacts, open_there)
+
+
+def test_with_contacts_open_fingers_catch_a_part_off_the_tcp():
+    """Open fingers closed 8 mm off the part's centre along their travel, or 8 mm across it: the twin's fingers sweep
+    it in, so with contacts it is lifted; the old rule wanted the TCP within 4 mm."""
+    for contacts in (False, True):
+        for off in ([0.008, 0, 0], [0, 0.008, 0]):
+            cell = _pick(contacts, True, np.array(off))
+            assert bool(cell.held[0]) is contacts, (contacts, off)
+            assert bool(cell.target[0, 2] > cell.half_height[0] + 0.09) is contacts
+
+
+def test_with_contacts_fingers_landing_on_the_cube_knock_it_over():
+    """Fingers brought down onto cube_push's cube from above: without contacts the cell slid the cube out from under
+    them as if pushed, with contacts it is knocked over and the push can no longer succeed."""
+    for contacts in (False, True):
+        cell = KinematicCell("cube_push", 1, obstacle=None, fidelity=CellFidelity(contacts=contacts))
+        cell.reset(np.ones(1, bool), np.zeros(1, int))
+        cube = cell.target[0].copy()
+        _move(cell, cube + [0.01, 0, 0.1], False)
+        _move(cell, cube + [0.01, 0, 0.0], False)
+        assert bool(cell.fallen[0]) is contacts
+        assert cell.target[0, 0] < cube[0] - 0.01  # slid toward the robot either way
+        _script_cells(cell)
+        assert bool(cell.success[0]) is not contacts
+
+
+def test_with_contacts_a_fingers_edge_on_the_cubes_corner_does_not_push_it():
+    """Closed fingers brought along x past the cube 2.8 cm off its centre line: their edge meets its corner. Without
+    contacts the cell pushed the cube on; with them the push needs the fingers' centre on the face, as the twin's
+    cube turns under a corner contact instead."""
+    for contacts in (False, True):
+        cell = KinematicCell("cube_push", 1, obstacle=None, fidelity=CellFidelity(contacts=contacts))
+        cell.reset(np.ones(1, bool), np.zeros(1, int))
+        cube = cell.target[0].copy()
+        side = np.array([0.0, 0.028, 0.0])
+        _move(cell, cube + side + [0.04, 0, 0.1], False)
+        _move(cell, cube + side + [0.04, 0, -0.008], False)
+        _move(cell, cube + side - [0.06, 0, 0.008], False, steps=20)
+        moved = cube[0] - cell.target[0, 0]
+        assert bool(moved > 0.05) is not contacts and bool(moved == 0.0) is contacts, (contacts, moved)
 
 
 def test_kinematic_cube_gone_past_its_goal_is_pushed_back_from_its_near_face():

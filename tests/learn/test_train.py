@@ -91,15 +91,16 @@ def test_cell_fidelity_is_recorded_where_set_and_only_the_kinematic_cell_takes_i
     from twincell.errors import ConfigError
 
     env = EnvConfig(spec=CellSpec(task="button_press"))
-    faithful = CellFidelity(collision_checks=4, speed_limit=True)
+    faithful = CellFidelity(collision_checks=4, speed_limit=True, contacts=True)
     swept = train(TrainConfig(env=env, steps=4096, seed=1, n_envs=16, rollout=2048, fidelity=faithful),
                   tmp_path / "swept", progress=False)
     plain = train(TrainConfig(env=env, steps=4096, seed=1, n_envs=16, rollout=2048), tmp_path / "plain", progress=False)
     meta = load_policy(swept["policy"], "button_press").meta
     assert swept["collision_checks"] == meta["collision_checks"] == 4 and swept["speed_limit"] is meta["speed_limit"] is True
+    assert swept["contacts"] is meta["contacts"] is True
     plain_meta = load_policy(plain["policy"], "button_press").meta
-    assert not {"collision_checks", "speed_limit"} & (set(plain) | set(plain_meta))
+    assert not {"collision_checks", "speed_limit", "contacts"} & (set(plain) | set(plain_meta))
     with pytest.raises(ConfigError, match="collision-checks"):
         CellFidelity(collision_checks=0)
-    with pytest.raises(ConfigError, match="--collision-checks 4 --speed-limit .*kinematic cell"):
+    with pytest.raises(ConfigError, match="--collision-checks 4 --speed-limit --contacts .*kinematic cell"):
         TrainConfig(env=env, backend="twin", n_envs=2, fidelity=faithful)

@@ -45,13 +45,16 @@ def add_fidelity_options(p: argparse.ArgumentParser, who: str = "kinematic backe
     p.add_argument("--speed-limit", action="store_true",
                    help=f"{who}: joints at most their rated speed a step, as in the twin (default: at each IK "
                         "solution at once)")
+    p.add_argument("--contacts", action="store_true",
+                   help=f"{who}: the fingers meet the parts as in the twin: a grasp only around the part, fingers "
+                        "landing on cube_push's cube knock it over, a push only with the fingers on its face")
 
 
 def cell_fidelity(args: argparse.Namespace):
     """The ``CellFidelity`` of parsed fidelity options."""
     from learn.kinematic_cell import CellFidelity
 
-    return CellFidelity(collision_checks=args.collision_checks, speed_limit=args.speed_limit)
+    return CellFidelity(collision_checks=args.collision_checks, speed_limit=args.speed_limit, contacts=args.contacts)
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
