@@ -17,11 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from learn.fidelity import CellFidelity
 from planning import zu3
 from planning.control import MAX_JOINT_STEP, RL_FLOOR, limit_joint_step
 from planning.kinematics import fk_frames, ik_nearest_batch, tcp_to_flange
 from twin import distance
-from twincell.errors import ConfigError
 from twin.obstacle import OBSTACLE_SHAPES, rail_position, sample_motion
 from twin.robot import box_poses, collision_boxes, link_frames
 from planning.stages import GRASP_TASKS, Stage, next_stage
@@ -42,45 +42,6 @@ def _down_poses(position: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     m[:, 0, 0], m[:, 0, 1], m[:, 1, 0], m[:, 1, 1], m[:, 2, 2], m[:, 3, 3] = c, s, s, -c, -1.0, 1.0
     m[:, :3, 3] = position
     return m
-
-
-@dataclass(frozen=True)
-class CellFidelity:
-    """Where the kinematic cell can follow the twin more closely than the cell every shipped recipe trained in (the
-    defaults), at a cost in speed. ``collision_checks``: collision tests along each control step's way (1: at its end
-    only, where a link can cross the 3 mm plate unseen between two tests; the twin's contacts see every crossing).
-    ``speed_limit``: the joints move at most their rated speed a step, a branch change carried through, as the twin's
-    ``planning.control.JointMotion`` moves them; without it the arm is at each IK solution at once, a step the twin
-    takes several for (in 3D, 29% of the shipped button_press policy's steps). ``contacts``: the fingers meet the
-    parts as the twin's physics has them where this cell was seen to allow what the twin does not: pick_place's part
-    is taken only from between the fingers as they close past it (shut beforehand they land on it; up to
-    ``_GRASP_REACH`` off the TCP it is still caught), fingers coming down onto cube_push's cube knock it over, and a
-    push needs the fingers' centre on the cube's face. A pure policy learns what only this cell allows (a SAC
-    cube_push policy succeeds in 43% of kinematic episodes, 13% with contacts, 2% in the twin); the adaptive split
-    leaves manipulation to the geometry planner, which opens, comes to the part, closes and pushes from behind
-    either way."""
-
-    collision_checks: int = 1
-    speed_limit: bool = False
-    contacts: bool = False
-
-    def __post_init__(self) -> None:
-        if isinstance(self.collision_checks, bool) or not isinstance(self.collision_checks, int) or \
-                self.collision_checks < 1:
-            raise ConfigError(f"--collision-checks (collision tests per control step) must be a whole number >= 1 (1: "
-                              f"at the step's end only), got {self.collision_checks!r}")
-        for name in ("speed_limit", "contacts"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
-
-    def header(self) -> dict:
-        """The settings that differ from the defaults, for a policy file's header (a default run's is as it was)."""
-        return {k: v for k, v in vars(self).items() if v != getattr(CellFidelity, k)}
-
-    def flags(self) -> list[str]:
-        """The same as ``twincell train`` flags."""
-        return ((["--collision-checks", str(self.collision_checks)] if self.collision_checks != 1 else [])
-                + (["--speed-limit"] if self.speed_limit else []) + (["--contacts"] if self.contacts else []))
 
 
 @dataclass

@@ -25,7 +25,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from learn.kinematic_cell import CellFidelity
+from learn.fidelity import CellFidelity, add_fidelity_options, fidelity_from
 from learn.policy import file_sha256
 from learn.shipped import METHODS, method_dir, read_manifest, scenario_name
 from twincell.spec import TASK_NAMES
@@ -278,12 +278,7 @@ def main() -> None:
     parser.add_argument("--runs", default="runs")
     parser.add_argument("--kinematic-steps", type=int, default=300_000)
     parser.add_argument("--twin-steps", type=int, default=100_000)
-    parser.add_argument("--collision-checks", type=int, default=1, metavar="K",
-                        help="the kinematic stage's collision tests along each control step (twincell train)")
-    parser.add_argument("--speed-limit", action="store_true",
-                        help="the kinematic stage's joints at their rated speed, as in the twin (twincell train)")
-    parser.add_argument("--contacts", action="store_true",
-                        help="the kinematic stage's fixture contacts, as in the twin (twincell train)")
+    add_fidelity_options(parser, who="the kinematic stage (twincell train)")
     parser.add_argument("--task-zone", type=float, default=0.0, metavar="M",
                         help="the switch the policies train on (twincell train --task-zone): 0, the paper's (default, "
                              "as the 1D files were shipped); 1.5, the zone everywhere, as every evaluation and session")
@@ -324,9 +319,7 @@ def main() -> None:
         else:
             entry = ship(task, Path(args.runs), args.kinematic_steps, args.twin_steps, args.episodes, args.seed,
                          args.method, args.obstacle, args.motion,
-                         CellFidelity(collision_checks=args.collision_checks, speed_limit=args.speed_limit,
-                                      contacts=args.contacts),
-                         args.task_zone, _hyper_flags(args))
+                         fidelity_from(args), args.task_zone, _hyper_flags(args))
         # Read again just before writing: another ship of the same folder (another task, trained meanwhile) may have
         # written its entry since this one started, and it must not be lost.
         manifest = read_manifest(args.method, scenario)

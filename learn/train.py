@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from learn.envs import EnvConfig, TwinCellEnv
-from learn.kinematic_cell import CellFidelity
+from learn.fidelity import CellFidelity
 from twincell.errors import ConfigError, UnknownNameError
 
 __all__ = ["TrainConfig", "train", "PPO_PAPER"]

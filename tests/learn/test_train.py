@@ -86,7 +86,7 @@ def test_the_sweeps_hyper_parameters_change_the_training_and_are_recorded(tmp_pa
 def test_cell_fidelity_is_recorded_where_set_and_only_the_kinematic_cell_takes_it(tmp_path):
     import pytest
 
-    from learn.kinematic_cell import CellFidelity
+    from learn.fidelity import CellFidelity
     from learn.policy import load_policy
     from twincell.errors import ConfigError
 

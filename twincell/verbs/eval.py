@@ -9,8 +9,9 @@ from __future__ import annotations
 import argparse
 import json
 
+from learn.fidelity import add_fidelity_options, fidelity_from
 from twincell.verbs.options import add_task_option, positive
-from twincell.verbs.train import add_env_options, add_fidelity_options, cell_fidelity, env_config
+from twincell.verbs.train import add_env_options, env_config
 
 HELP = "evaluate a policy in the SAPIEN twin with the paper's metrics (Table 2)"
 
@@ -35,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from twincell.errors import ConfigError
 
     policy = args.policy or shipped_policy(args.task)
-    fidelity = cell_fidelity(args)
+    fidelity = fidelity_from(args)
     if fidelity.header() and not args.kinematic:
         raise ConfigError(f"{' '.join(fidelity.flags())}: the kinematic cell's fidelity to the twin; add --kinematic, "
                           "or leave them out to evaluate in the twin")

@@ -10,6 +10,7 @@ import argparse
 import json
 import sys
 
+from learn.fidelity import add_fidelity_options, fidelity_from
 from twincell.verbs.options import add_cell_options, add_planner_options, add_task_option, cell_spec, planner_params
 
 HELP = "train a policy with stable-baselines3 (PPO with the paper's settings, or SAC)"
@@ -38,25 +39,6 @@ def env_config(args: argparse.Namespace):
                      reward=RewardConfig(alpha=args.reward_factor, step_cost=args.step_cost), action=args.action)
 
 
-def add_fidelity_options(p: argparse.ArgumentParser, who: str = "kinematic backend") -> None:
-    """The kinematic cell's fidelity to the twin (``learn.kinematic_cell.CellFidelity``), shared with ``eval``."""
-    p.add_argument("--collision-checks", type=int, default=1, metavar="K",
-                   help=f"{who}: collision tests along each control step's way (default 1: at its end)")
-    p.add_argument("--speed-limit", action="store_true",
-                   help=f"{who}: joints at most their rated speed a step, as in the twin (default: at each IK "
-                        "solution at once)")
-    p.add_argument("--contacts", action="store_true",
-                   help=f"{who}: the fingers meet the parts as in the twin: a grasp only around the part, fingers "
-                        "landing on cube_push's cube knock it over, a push only with the fingers on its face")
-
-
-def cell_fidelity(args: argparse.Namespace):
-    """The ``CellFidelity`` of parsed fidelity options."""
-    from learn.kinematic_cell import CellFidelity
-
-    return CellFidelity(collision_checks=args.collision_checks, speed_limit=args.speed_limit, contacts=args.contacts)
-
-
 def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("train", help=HELP)
     add_task_option(p)
@@ -68,7 +50,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--n-envs", type=int, default=0, help="parallel environments (default 64 kinematic, 2 twin)")
     p.add_argument("--shards", type=int, default=1,
                    help="kinematic backend: split the cells over this many processes (2 uses both cores)")
-    add_fidelity_options(p)
+    add_fidelity_options(p, who="kinematic backend")
     p.add_argument("--init", help="policy file to start from (e.g. a kinematic pre-training, fine-tuned in the twin)")
     p.add_argument("--learning-rate", type=float, help="initial learning rate (default 3e-4; PPO's decays to 0)")
     p.add_argument("--ent-coef", type=float, help="entropy coefficient (default: PPO 0, SAC auto)")
@@ -84,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
 
     config = TrainConfig(env=env_config(args), algo=args.algo, steps=args.steps, seed=args.seed,
                          backend=args.backend, n_envs=args.n_envs if args.n_envs else (64 if args.backend == "kinematic" else 2),
-                         init=args.init, shards=args.shards, fidelity=cell_fidelity(args),
+                         init=args.init, shards=args.shards, fidelity=fidelity_from(args),
                          learning_rate=args.learning_rate, ent_coef=args.ent_coef, rollout=args.rollout)
     summary = train(config, args.output, progress=not args.json, command="twincell " + " ".join(sys.argv[1:]))
     if args.json:
